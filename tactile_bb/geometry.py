@@ -1,0 +1,104 @@
+"""Planar geometry: the ground floor of the package (pure `jnp`, vmappable).
+
+Poses are ``(x, y, theta)`` in the simulation length unit (decimetres, see
+``tactile_bb.params``) and radians. Corner and side indices follow one convention:
+corner ``i`` of a rectangle lies at ``(±w/2, ±b/2)`` in the order
+``(+,+), (-,+), (-,-), (+,-)``; side ``m`` of a square has outward normal at angle
+``theta + m*pi/2``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+_CORNER_SIGNS = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+
+
+def wrap_angle(angle: ArrayLike, period: float = 2 * jnp.pi) -> Float[Array, "..."]:
+    """Wrap ``angle`` into ``[-period/2, period/2)`` (a square repeats every pi/2)."""
+    angle = jnp.asarray(angle)
+    return jnp.mod(angle + period / 2, period) - period / 2
+
+
+def rotation(theta: ArrayLike) -> Float[Array, "... 2 2"]:
+    """Rotation matrices for angles ``theta`` (radians)."""
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def to_local(point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"]) -> Float[Array, "2"]:
+    """Express a world ``point`` in the frame of ``pose``."""
+    pose = jnp.asarray(pose)
+    d = jnp.asarray(point) - pose[:2]
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    return jnp.stack([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+
+def to_world(point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"]) -> Float[Array, "2"]:
+    """Express a ``point`` given in the frame of ``pose`` in the world frame."""
+    pose = jnp.asarray(pose)
+    p = jnp.asarray(point)
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    return pose[:2] + jnp.stack([c * p[0] - s * p[1], s * p[0] + c * p[1]])
+
+
+def rect_corners(
+    pose: Float[ArrayLike, "3"], width: ArrayLike, breadth: ArrayLike
+) -> Float[Array, "4 2"]:
+    """World coordinates of the four corners of a ``width`` x ``breadth`` rectangle."""
+    pose = jnp.asarray(pose)
+    half = jnp.stack([jnp.asarray(width), jnp.asarray(breadth)]) / 2
+    local = _CORNER_SIGNS * half
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    x = pose[0] + c * local[:, 0] - s * local[:, 1]
+    y = pose[1] + s * local[:, 0] + c * local[:, 1]
+    return jnp.stack([x, y], -1)
+
+
+def square_perimeter_distance(
+    point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"], side: ArrayLike
+) -> tuple[Float[Array, ""], Int[Array, ""]]:
+    """Shortest distance from ``point`` to the perimeter of a square of edge ``side``.
+
+    Returns ``(distance, m)`` with ``m`` the index of the nearest side, whose outward
+    normal is at ``theta + m*pi/2``. Points inside the square are measured to the
+    perimeter too (distance >= 0 either way).
+    """
+    p = to_local(point, pose)
+    half = jnp.asarray(side) / 2
+    excess = jnp.abs(p) - half
+    outside = jnp.sqrt(jnp.sum(jnp.maximum(excess, 0.0) ** 2) + 1e-300)
+    inside = -jnp.max(excess)
+    dist = jnp.where(jnp.max(excess) > 0, outside, inside)
+    # The nearest side maximises the projection on its outward normal.
+    projections = jnp.stack([p[0], p[1], -p[0], -p[1]])
+    return dist, jnp.argmax(projections).astype(jnp.int32)
+
+
+def rects_overlap(
+    pose_a: Float[ArrayLike, "3"],
+    size_a: Float[ArrayLike, "2"],
+    pose_b: Float[ArrayLike, "3"],
+    size_b: Float[ArrayLike, "2"],
+) -> Bool[Array, ""]:
+    """Whether two oriented rectangles overlap with positive area (separating axes)."""
+    pose_a, pose_b = jnp.asarray(pose_a), jnp.asarray(pose_b)
+    size_a, size_b = jnp.asarray(size_a), jnp.asarray(size_b)
+    axes_a = rotation(pose_a[2])  # columns are the rectangle's axes
+    axes_b = rotation(pose_b[2])
+    axes = jnp.concatenate([axes_a.T, axes_b.T], 0)  # [4, 2] unit vectors
+    centre_gap = pose_b[:2] - pose_a[:2]
+
+    def half_extent(axes_r, size):
+        # Projection radius of a rectangle on each test axis.
+        return jnp.abs(axes @ axes_r[:, 0]) * size[0] / 2 + jnp.abs(axes @ axes_r[:, 1]) * size[1] / 2
+
+    gap = jnp.abs(axes @ centre_gap)
+    return jnp.all(gap < half_extent(axes_a, size_a) + half_extent(axes_b, size_b))
+
+
+def point_in_rect(point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"], size: Float[ArrayLike, "2"]) -> Bool[Array, ""]:
+    """Whether ``point`` lies inside the oriented rectangle."""
+    p = to_local(point, pose)
+    return jnp.all(jnp.abs(p) <= jnp.asarray(size) / 2)

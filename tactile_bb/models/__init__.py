@@ -1,0 +1,11 @@
+"""Factor potentials and the log-joint of the hierarchical object model."""
+
+from tactile_bb.models.board import (
+    QUEUE_LENGTH, Board, LegRow, Shapelets, TableRow, leg_row, set_leg, set_table, table_row,
+    validate_board, validate_shapelets,
+)
+from tactile_bb.models.logjoint import (
+    LogJointTerms, corner_counts, delta_leg, delta_leg_shapelet, delta_table, delta_table_leg,
+    evaluate_log_joint, leg_log_prior, log_joint, log_joint_terms, shapelet_cause_sums,
+    shapelet_log_likelihood, table_log_terms,
+)
