@@ -1,0 +1,429 @@
+"""Blackboard moves over a fixed-capacity board, as pure kernels.
+
+Each kernel is valid alone: a self-reverse move (random walks, re-parenting) or one
+involutive pair of mutually reverse moves (birth/death of orphan legs, of child legs,
+of tables with the legs they adopt) that draws a direction bit, builds the proposal
+either way and pays one local delta. Kernels follow
+``kernel(key, state, problem, beta, config) -> (state, MoveInfo)`` for one chain;
+the driver vmaps them over chains and scans over steps.
+
+Acceptance rules:
+  ``"rjmcmc"``  Metropolis-Hastings / reversible jump with every proposal density:
+                the chain targets P^beta exactly (set-valued proposals, so no
+                permutation factors: births fill the first free slot, deaths pick
+                uniformly among the eligible hypotheses).
+  ``"paper"``   eq. 29 as the paper does it: Gibbs/Barker acceptance
+                sigma(beta * (logP_new - logP_old)) of the Markov-blanket conditional,
+                ignoring proposal densities (exact only for the symmetric moves).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from tactile_bb.geometry import rect_corners
+from tactile_bb.inference import proposals as Q
+from tactile_bb.models import (
+    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, set_leg, set_table,
+    shapelet_cause_sums, table_row,
+)
+from tactile_bb.models.logjoint import leg_shapelet_log_terms
+from tactile_bb.params import ModelParams
+
+MOVES = ("leg_birth_death", "child_birth_death", "table_birth_death", "reparent", "leg_walk", "table_walk")
+NUM_MOVES = len(MOVES)
+
+
+class SamplerConfig(eqx.Module):
+    """Static settings of the blackboard sampler."""
+
+    acceptance: Literal["rjmcmc", "paper"] = eqx.field(static=True, default="rjmcmc")
+    move_probs: tuple[float, ...] = eqx.field(static=True, default=(0.2, 0.15, 0.15, 0.1, 0.25, 0.15))
+    adopt_radius: float = eqx.field(static=True, default=0.6)
+    scales: Q.ProposalScales = eqx.field(static=True, default=Q.ProposalScales())
+    refresh_every: int = eqx.field(static=True, default=50)
+    prune: bool = eqx.field(static=True, default=False)
+    support: Literal["linked", "full"] = eqx.field(static=True, default="linked")
+    link_delta: float = eqx.field(static=True, default=9.0)
+
+    def __check_init__(self):
+        if self.acceptance not in ("rjmcmc", "paper"):
+            raise ValueError(f"acceptance must be 'rjmcmc' or 'paper', got {self.acceptance!r}")
+        if len(self.move_probs) != NUM_MOVES or min(self.move_probs) < 0 or sum(self.move_probs) <= 0:
+            raise ValueError(f"move_probs must be {NUM_MOVES} non-negative weights, got {self.move_probs!r}")
+        if self.adopt_radius <= 0:
+            raise ValueError(f"adopt_radius must be positive, got {self.adopt_radius}")
+        if self.support not in ("linked", "full"):
+            raise ValueError(f"support must be 'linked' or 'full', got {self.support!r}")
+        if self.refresh_every < 1:
+            raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
+
+    @classmethod
+    def paper(cls, r1: float = 0.25, r2: float = 0.5, r3: float = 0.75, **kw) -> "SamplerConfig":
+        """Algorithm 1's per-hypothesis thresholds r1 < r2 < r3 (death, change of parent,
+        child, parent proposals) with the paper's acceptance and pruning.
+
+        Shapelet-driven leg births and pose moves keep their default weights; the four
+        hypothesis moves share the rest in the thresholds' proportions."""
+        if not 0 < r1 < r2 < r3 < 1:
+            raise ValueError(f"thresholds must satisfy 0 < r1 < r2 < r3 < 1, got {(r1, r2, r3)}")
+        death, reparent, child, parent = r1, r2 - r1, r3 - r2, 1 - r3
+        hyp = 0.6  # share of the four hypothesis moves
+        # Deaths live inside the birth/death pairs: split them over the three pairs.
+        probs = (0.2 + hyp * death / 3, hyp * (child + death / 3), hyp * (parent + death / 3), hyp * reparent, 0.12, 0.08)
+        total = sum(probs)
+        return cls(acceptance="paper", move_probs=tuple(p / total for p in probs), prune=True, support="full", **kw)
+
+
+class Problem(eqx.Module):
+    """What the sampler conditions on: the model, the shapelet queue, the pose domain
+    ``(xmin, xmax, ymin, ymax)`` in dm that bounds every hypothesis (it makes the flat
+    priors proper), and (test mode) finite candidate poses for legs ``[Lc, 3]`` and
+    tables ``[Tc, 3]``."""
+
+    params: ModelParams
+    shapelets: Shapelets
+    domain: Float[Array, "4"]
+    leg_candidates: Float[Array, "Lc 3"] | None = None
+    table_candidates: Float[Array, "Tc 3"] | None = None
+
+    @classmethod
+    def around(cls, params: ModelParams, shapelets: Shapelets, margin: float = 8.0, **kw) -> "Problem":
+        """A problem whose domain is the shapelets' bounding box grown by ``margin`` dm."""
+        return cls(params, shapelets, domain_around(shapelets, margin), **kw)
+
+
+def domain_around(shapelets: Shapelets, margin) -> Float[Array, "4"]:
+    """Bounding box of the active shapelets grown by ``margin`` (a unit box if none)."""
+    big = jnp.asarray(jnp.inf, shapelets.xy.dtype)
+    lo = jnp.min(jnp.where(shapelets.mask[:, None], shapelets.xy, big), 0)
+    hi = jnp.max(jnp.where(shapelets.mask[:, None], shapelets.xy, -big), 0)
+    lo = jnp.where(jnp.any(shapelets.mask), lo, 0.0) - margin
+    hi = jnp.where(jnp.any(shapelets.mask), hi, 0.0) + margin
+    return jnp.stack([lo[0], hi[0], lo[1], hi[1]])
+
+
+class ChainState(eqx.Module):
+    """One chain: its board, the cached shapelet cause sums and log-joint, its MAP."""
+
+    board: Board
+    cause_sums: Float[Array, " S"]
+    leg_linked: Bool[Array, " M"]
+    log_joint: Float[Array, ""]
+    map_board: Board
+    map_log_joint: Float[Array, ""]
+
+
+class MoveInfo(eqx.Module):
+    """What one step did, per chain."""
+
+    move: Int[Array, ""]
+    accepted: Bool[Array, ""]
+    valid: Bool[Array, ""]
+    overflow: Bool[Array, ""]
+
+
+# ------------------------------------------------------------------ support
+# The "linked" support is the reversible counterpart of Algorithm 1's pruning: the
+# target gives zero mass to boards where an orphan leg explains no shapelet, a table
+# has no child that does, or a child stands further than ``adopt_radius`` from its
+# corner. It keeps the flat priors from filling the domain with unobserved hypotheses.
+def leg_links(problem: Problem, config: "SamplerConfig", leg: LegRow) -> Bool[Array, ""]:
+    """Whether ``leg`` explains some shapelet within ``Delta_LS < link_delta``."""
+    terms = leg_shapelet_log_terms(problem.params, problem.shapelets, leg)
+    close = (jnp.log(problem.params.alpha_S) - terms) < config.link_delta
+    return leg.active & jnp.any(close & problem.shapelets.mask)
+
+
+def all_leg_links(problem: Problem, config: "SamplerConfig", board: Board) -> Bool[Array, " M"]:
+    return jax.vmap(lambda j: leg_links(problem, config, leg_row(board, j)))(jnp.arange(board.max_legs))
+
+
+def _leg_placed(config, board: Board, links, j):
+    """Leg ``j`` is inactive, a linked orphan, or a child near its corner."""
+    leg = leg_row(board, j)
+    k = jnp.clip(leg.parent, 0)
+    has_parent = (leg.parent >= 0) & board.table_active[k]
+    corner = rect_corners(board.table_pose[k], board.table_size[k, 0], board.table_size[k, 1])[jnp.clip(leg.corner, 0, 3)]
+    near = jnp.linalg.norm(corner - leg.pose[:2]) < config.adopt_radius
+    return ~leg.active | jnp.where(has_parent, near, links[j])
+
+
+def _table_supported(board: Board, links, k):
+    """Table ``k`` is inactive (or no table) or has a linked child."""
+    kk = jnp.clip(k, 0)
+    children = board.leg_active & (board.leg_parent == k)
+    return (k < 0) | ~board.table_active[kk] | jnp.any(children & links)
+
+
+def support_ok(problem: Problem, config: "SamplerConfig", board: Board) -> Bool[Array, ""]:
+    """Whether ``board`` lies in the sampler's support (always true for ``"full"``)."""
+    if config.support == "full":
+        return jnp.asarray(True)
+    links = all_leg_links(problem, config, board)
+    legs_ok = jax.vmap(lambda j: _leg_placed(config, board, links, j))(jnp.arange(board.max_legs))
+    tables_ok = jax.vmap(lambda k: _table_supported(board, links, k))(jnp.arange(board.max_tables))
+    return jnp.all(legs_ok) & jnp.all(tables_ok)
+
+
+def init_state(problem: Problem, board: Board, config: "SamplerConfig") -> ChainState:
+    """A chain started at ``board``."""
+    lj = log_joint(problem.params, board, problem.shapelets)
+    sums = shapelet_cause_sums(problem.params, board, problem.shapelets)
+    return ChainState(board, sums, all_leg_links(problem, config, board), lj, board, lj)
+
+
+def refresh(problem: Problem, state: ChainState) -> ChainState:
+    """Recompute the cached sums and log-joint (float drift guard)."""
+    sums = shapelet_cause_sums(problem.params, state.board, problem.shapelets)
+    lj = log_joint(problem.params, state.board, problem.shapelets)
+    return eqx.tree_at(lambda s: (s.cause_sums, s.log_joint), state, (sums, lj))
+
+
+def _accept(key, log_ratio_q, delta, beta, valid, config: SamplerConfig):
+    if config.acceptance == "rjmcmc":
+        log_alpha = beta * delta + log_ratio_q
+    else:
+        log_alpha = jax.nn.log_sigmoid(beta * delta)
+    log_u = jnp.log(jax.random.uniform(key))
+    return valid & jnp.isfinite(delta) & (log_u < log_alpha)
+
+
+def _commit(state: ChainState, accept, new_board, new_sums, new_links, delta) -> ChainState:
+    board = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new_board, state.board)
+    sums = jnp.where(accept, new_sums, state.cause_sums)
+    links = jnp.where(accept, new_links, state.leg_linked)
+    lj = state.log_joint + jnp.where(accept, delta, 0.0)
+    better = lj > state.map_log_joint
+    map_board = jax.tree.map(lambda a, b: jnp.where(better, a, b), board, state.map_board)
+    return ChainState(board, sums, links, lj, map_board, jnp.maximum(lj, state.map_log_joint))
+
+
+def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q, valid, move, overflow=False):
+    valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
+    delta, sums = delta_leg(problem.params, state.board, problem.shapelets, state.cause_sums, j, new_row)
+    new_board = set_leg(state.board, j, new_row)
+    links = state.leg_linked.at[j].set(leg_links(problem, config, new_row))
+    if config.support == "linked":
+        old_parent = state.board.leg_parent[j]
+        valid = valid & _leg_placed(config, new_board, links, j)
+        valid = valid & _table_supported(new_board, links, old_parent) & _table_supported(new_board, links, new_row.parent)
+    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
+    state = _commit(state, accept, new_board, sums, links, delta)
+    return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+
+
+def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move, overflow=False):
+    valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
+    delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
+    new_board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), set_table(state.board, k, new_row), (parent, corner))
+    if config.support == "linked":
+        touched = (state.board.leg_parent == k) | (parent == k)
+        placed = jax.vmap(lambda j: _leg_placed(config, new_board, state.leg_linked, j))(jnp.arange(new_board.max_legs))
+        valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
+    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
+    state = _commit(state, accept, new_board, state.cause_sums, state.leg_linked, delta)
+    return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+
+
+def _first_free(active):
+    return jnp.argmin(active).astype(jnp.int32), jnp.all(active)
+
+
+def _orphans(board: Board):
+    return board.leg_active & ((board.leg_parent < 0) | ~board.table_active[jnp.clip(board.leg_parent, 0)])
+
+
+def _new_leg(params, pose, parent, corner, active=True):
+    return LegRow(pose, jnp.asarray(params.leg_width, pose.dtype), jnp.zeros((), pose.dtype),
+                  jnp.asarray(parent, jnp.int32), jnp.asarray(corner, jnp.int32), jnp.asarray(active))
+
+
+# ------------------------------------------------------------------ kernels
+def leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death."""
+    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
+    board, params, sh = state.board, problem.params, problem.shapelets
+    birth = jax.random.bernoulli(k_dir)
+    orphans = _orphans(board)
+    # Birth side.
+    free, full = _first_free(board.leg_active)
+    pose = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
+    log_q_birth = Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
+    n_orphans = jnp.sum(orphans)
+    birth_ratio = -jnp.log(n_orphans + 1.0) - log_q_birth
+    birth_valid = ~full
+    # Death side.
+    victim, count = Q.choose(k_pick, orphans)
+    dead_pose = board.leg_pose[victim]
+    death_ratio = Q.log_q_orphan_leg(dead_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates) + jnp.log(jnp.maximum(count, 1))
+    death_valid = count > 0
+    j = jnp.where(birth, free, victim)
+    new_row = jnp.where(birth, 1, 0)
+    row = _new_leg(params, jnp.where(birth, pose, dead_pose), -1, -1, new_row.astype(bool))
+    return _leg_move(k_acc, state, problem, beta, config, j, row,
+                     jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, death_valid), 0,
+                     overflow=birth & full)
+
+
+def child_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """A table proposes a leg at one of its corners, Q(ch(T) | T), paired with the death
+    of a leg that has a parent."""
+    k_dir, k_table, k_corner, k_pose, k_pick, k_acc = jax.random.split(key, 6)
+    board, params = state.board, problem.params
+    discrete = problem.leg_candidates is not None
+    birth = jax.random.bernoulli(k_dir)
+    parented = board.leg_active & ~_orphans(board)
+    n_parented = jnp.sum(parented)
+    k, n_tables = Q.choose(k_table, board.table_active)
+    corner = jax.random.randint(k_corner, (), 0, 4)
+    mean = Q.child_leg_mean(board.table_pose[k], board.table_size[k], corner)
+    pose = Q.sample_child_leg(k_pose, mean, config.scales, discrete)
+    free, full = _first_free(board.leg_active)
+    log_q_fwd = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0) + Q.log_q_child_leg(pose, mean, config.scales, discrete)
+    birth_ratio = -jnp.log(n_parented + 1.0) - log_q_fwd
+    birth_valid = (n_tables > 0) & ~full
+    victim, count = Q.choose(k_pick, parented)
+    vk, vc = board.leg_parent[victim], board.leg_corner[victim]
+    vmean = Q.child_leg_mean(board.table_pose[jnp.clip(vk, 0)], board.table_size[jnp.clip(vk, 0)], jnp.clip(vc, 0, 3))
+    death_ratio = (-jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)
+                   + Q.log_q_child_leg(board.leg_pose[victim], vmean, config.scales, discrete) + jnp.log(jnp.maximum(count, 1)))
+    j = jnp.where(birth, free, victim)
+    row = jnp.where(birth, 1, 0).astype(bool)
+    new_row = _new_leg(params, jnp.where(birth, pose, board.leg_pose[victim]),
+                       jnp.where(birth, k, vk), jnp.where(birth, corner, vc), row)
+    return _leg_move(k_acc, state, problem, beta, config, j, new_row,
+                     jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, count > 0), 1,
+                     overflow=birth & full & (n_tables > 0))
+
+
+def adoption(board: Board, table_pose, table_size, k, orphans, radius):
+    """Deterministic rule A(T): every orphan leg within ``radius`` of a corner of the
+    table joins it at its nearest corner. Returns the new (parent, corner) arrays."""
+    corners = rect_corners(table_pose, table_size[0], table_size[1])  # [4, 2]
+    dist = jnp.linalg.norm(board.leg_pose[:, None, :2] - corners[None], axis=-1)  # [M, 4]
+    nearest = jnp.argmin(dist, -1).astype(jnp.int32)
+    adopt = orphans & (jnp.min(dist, -1) < radius)
+    return jnp.where(adopt, k, board.leg_parent), jnp.where(adopt, nearest, board.leg_corner), adopt
+
+
+def table_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """An orphan leg proposes a table with itself at a corner, Q(pa(L) | L); the new
+    table adopts nearby orphans by rule A. Paired with a table's death, which orphans
+    its legs (and is impossible unless A would re-adopt exactly them)."""
+    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
+    board, params = state.board, problem.params
+    size = params.table_size.astype(board.table_pose.dtype)
+    birth = jax.random.bernoulli(k_dir)
+    orphans = _orphans(board)
+    n_tables = jnp.sum(board.table_active)
+    # Birth side.
+    free, full = _first_free(board.table_active)
+    pose = Q.sample_table(k_pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates)
+    b_parent, b_corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
+    log_q_fwd = Q.log_q_table(pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates)
+    birth_ratio = -jnp.log(n_tables + 1.0) - log_q_fwd
+    birth_valid = ~full
+    # Death side: orphan the children, then check that A would take exactly them back.
+    k, count = Q.choose(k_pick, board.table_active)
+    children = board.leg_active & (board.leg_parent == k)
+    d_parent = jnp.where(children, -1, board.leg_parent)
+    d_corner = jnp.where(children, -1, board.leg_corner)
+    after = eqx.tree_at(lambda b: (b.table_active, b.leg_parent, b.leg_corner), board,
+                        (board.table_active.at[k].set(False), d_parent, d_corner))
+    after_orphans = _orphans(after)
+    r_parent, r_corner, _ = adoption(after, board.table_pose[k], board.table_size[k], k, after_orphans, config.adopt_radius)
+    reversible = jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
+    log_q_rev = Q.log_q_table(board.table_pose[k], after, after_orphans, board.table_size[k], config.scales, problem.domain,
+                          problem.table_candidates)
+    death_ratio = log_q_rev + jnp.log(jnp.maximum(count, 1.0))
+    death_valid = (count > 0) & reversible
+    slot = jnp.where(birth, free, k)
+    row = TableRow(jnp.where(birth, pose, board.table_pose[k]), jnp.where(birth, size, board.table_size[k]),
+                   jnp.zeros((), pose.dtype), birth)
+    parent = jnp.where(birth, b_parent, d_parent)
+    corner = jnp.where(birth, b_corner, d_corner)
+    return _table_move(k_acc, state, problem, beta, config, slot, row, parent, corner,
+                       jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, death_valid), 2,
+                       overflow=birth & full)
+
+
+def reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """Change of parent: a leg picks uniformly among the null cause, every (table,
+    corner) within ``adopt_radius`` and its current parent; the Hastings factor is the
+    ratio of the two option counts (they differ when the current parent is far)."""
+    k_leg, k_new, k_acc = jax.random.split(key, 3)
+    board = state.board
+    j, n_legs = Q.choose(k_leg, board.leg_active)
+    corners = jax.vmap(lambda p, s: rect_corners(p, s[0], s[1]))(board.table_pose, board.table_size)  # [K, 4, 2]
+    near = (jnp.linalg.norm(corners - board.leg_pose[j, :2], axis=-1) < config.adopt_radius) & board.table_active[:, None]
+    near = jnp.concatenate([jnp.ones(1, bool), near.reshape(-1)])  # option 0 is the null cause
+    old = leg_row(board, j)
+    has_parent = (old.parent >= 0) & board.table_active[jnp.clip(old.parent, 0)]
+    current = jnp.where(has_parent, 1 + old.parent * 4 + jnp.clip(old.corner, 0, 3), 0)
+    options = near.at[current].set(True)
+    pick, n_forward = Q.choose(k_new, options)
+    n_reverse = jnp.sum(near.at[pick].set(True))
+    parent = jnp.where(pick == 0, -1, (pick - 1) // 4).astype(jnp.int32)
+    corner = jnp.where(pick == 0, -1, (pick - 1) % 4).astype(jnp.int32)
+    new_row = LegRow(old.pose, old.width, old.texture, parent, corner, old.active)
+    log_ratio_q = jnp.log(n_forward * 1.0) - jnp.log(n_reverse * 1.0)
+    return _leg_move(k_acc, state, problem, beta, config, j, new_row, log_ratio_q, n_legs > 0, 3)
+
+
+def leg_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """Random-walk move of one leg's pose (symmetric)."""
+    k_leg, k_step, k_acc = jax.random.split(key, 3)
+    j, n_legs = Q.choose(k_leg, state.board.leg_active)
+    old = leg_row(state.board, j)
+    pose = Q.walk(k_step, old.pose, config.scales.walk_leg_xy, config.scales.walk_leg_theta, problem.leg_candidates)
+    new_row = LegRow(pose, old.width, old.texture, old.parent, old.corner, old.active)
+    return _leg_move(k_acc, state, problem, beta, config, j, new_row, jnp.zeros(()), n_legs > 0, 4)
+
+
+def table_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+    """Random-walk move of one table's pose, its legs staying attached (symmetric)."""
+    k_table, k_step, k_acc = jax.random.split(key, 3)
+    board = state.board
+    k, n_tables = Q.choose(k_table, board.table_active)
+    old = table_row(board, k)
+    pose = Q.walk(k_step, old.pose, config.scales.walk_table_xy, config.scales.walk_table_theta, problem.table_candidates)
+    new_row = TableRow(pose, old.size, old.texture, old.active)
+    return _table_move(k_acc, state, problem, beta, config, k, new_row, board.leg_parent, board.leg_corner,
+                       jnp.zeros(()), n_tables > 0, 5)
+
+
+KERNELS = (leg_birth_death, child_birth_death, table_birth_death, reparent, leg_walk, table_walk)
+
+
+def prune(problem: Problem, state: ChainState) -> ChainState:
+    """Algorithm 1's pruning: drop every hypothesis not linked to a shapelet directly
+    or through a common ancestor (a leg explains a shapelet better than the null
+    cause; a table is linked through such a child). Not a valid MCMC move."""
+    board, params, sh = state.board, problem.params, problem.shapelets
+    legs = jax.vmap(lambda j: leg_row(board, j))(jnp.arange(board.max_legs))
+    terms = jax.vmap(lambda leg: leg_shapelet_log_terms(params, sh, leg))(legs)  # [M, S]
+    direct = jnp.any((terms > jnp.log(params.c_S)) & sh.mask[None], -1) & board.leg_active
+    parent = jnp.clip(board.leg_parent, 0)
+    table_linked = jnp.zeros(board.max_tables, bool).at[parent].max(direct & (board.leg_parent >= 0))
+    keep_leg = direct | ((board.leg_parent >= 0) & table_linked[parent] & board.leg_active)
+    keep_table = table_linked & board.table_active
+    orphaned = (board.leg_parent >= 0) & ~keep_table[parent]
+    pruned = eqx.tree_at(
+        lambda b: (b.table_active, b.leg_active, b.leg_parent, b.leg_corner), board,
+        (keep_table, keep_leg, jnp.where(orphaned, -1, board.leg_parent), jnp.where(orphaned, -1, board.leg_corner)),
+    )
+    return refresh(problem, eqx.tree_at(lambda s: s.board, state, pruned))
+
+
+def prune_and_refresh(problem: Problem, state: ChainState, config: "SamplerConfig") -> ChainState:
+    """Periodic maintenance: the paper's pruning if configured, else an exact refresh."""
+    if config.prune:
+        state = prune(problem, state)
+        return eqx.tree_at(lambda s: s.leg_linked, state, all_leg_links(problem, config, state.board))
+    return refresh(problem, state)

@@ -1,0 +1,193 @@
+"""Drivers of the blackboard sampler: many chains at once, annealed or tempered.
+
+One compiled call per run: ``lax.scan`` over steps, ``vmap`` over chains (and rungs).
+The move type of a step is drawn from a key shared by all chains, so ``lax.switch``
+runs one kernel for the whole batch instead of every branch under ``vmap``; each
+kernel is valid alone, so the random mixture keeps the target.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from tactile_bb.inference import blackboard as bb
+from tactile_bb.inference.tempering import TemperedTrace, run_tempered
+from tactile_bb.models import Board, validate_board, validate_shapelets
+
+
+class MoveStats(eqx.Module):
+    """Proposal and acceptance counts per move type (summed over chains and steps)."""
+
+    proposed: Float[Array, "... 6"]
+    valid: Float[Array, "... 6"]
+    accepted: Float[Array, "... 6"]
+    overflow: Float[Array, "..."]
+
+    def acceptance(self) -> dict[str, float]:
+        """Accepted / valid proposals per move name."""
+        acc, val = np.asarray(self.accepted), np.asarray(self.valid)
+        acc = acc.reshape(-1, bb.NUM_MOVES).sum(0)
+        val = val.reshape(-1, bb.NUM_MOVES).sum(0)
+        return {name: float(a / v) if v else float("nan") for name, a, v in zip(bb.MOVES, acc, val)}
+
+
+class RunResult(eqx.Module):
+    """Final chain states, per-step traces and move statistics of a run."""
+
+    states: bb.ChainState
+    log_joint_trace: Float[Array, "T ..."]
+    num_tables_trace: Int[Array, "T ..."]
+    stats: MoveStats
+    tempered: TemperedTrace | None = None
+    state_of_rung: Int[Array, "R C"] | None = None
+
+    @property
+    def map_index(self) -> Int[Array, ""]:
+        """Flat index of the chain whose MAP log-joint is highest."""
+        return jnp.argmax(self.states.map_log_joint.reshape(-1))
+
+    def map_board(self) -> Board:
+        """The overall MAP board (highest log-joint seen by any chain)."""
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[self.states.map_log_joint.ndim:]), self.states.map_board)
+        return jax.tree.map(lambda x: x[self.map_index], flat)
+
+
+def sanitise(board: Board) -> Board:
+    """Point legs whose parent slot is inactive at the null cause."""
+    stale = (board.leg_parent >= 0) & ~board.table_active[jnp.clip(board.leg_parent, 0)]
+    return eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board,
+                       (jnp.where(stale, -1, board.leg_parent), jnp.where(stale, -1, board.leg_corner)))
+
+
+def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Problem, betas, config: bb.SamplerConfig,
+                    chain_axes: int = 1):
+    """One move for every chain; ``states`` and ``betas`` carry ``chain_axes`` leading axes."""
+    k_move, k_chains = jax.random.split(key)
+    probs = jnp.asarray(config.move_probs) / sum(config.move_probs)
+    move = jax.random.choice(k_move, bb.NUM_MOVES, p=probs)
+    batch_shape = betas.shape
+    keys = jax.random.split(k_chains, int(np.prod(batch_shape))).reshape(batch_shape + k_chains.shape)
+
+    def batched(kernel):
+        fn = lambda k, s, b: kernel(k, s, problem, b, config)
+        for _ in range(chain_axes):
+            fn = jax.vmap(fn)
+        return lambda: fn(keys, states, betas)
+
+    return jax.lax.switch(move, [batched(kernel) for kernel in bb.KERNELS])
+
+
+def _maintain(t, states, problem, config, chain_axes):
+    """Periodic exact refresh of the caches (and the paper's pruning)."""
+    def do(s):
+        fn = lambda x: bb.prune_and_refresh(problem, x, config)
+        for _ in range(chain_axes):
+            fn = jax.vmap(fn)
+        return fn(s)
+
+    return jax.lax.cond((t % config.refresh_every) == config.refresh_every - 1, do, lambda s: s, states)
+
+
+def _accumulate(stats: MoveStats, info: bb.MoveInfo) -> MoveStats:
+    one_hot = jax.nn.one_hot(info.move, bb.NUM_MOVES)  # [..., 6]
+    reduce = lambda x: jnp.sum(x.reshape(-1, bb.NUM_MOVES), 0)
+    return MoveStats(
+        stats.proposed + reduce(one_hot),
+        stats.valid + reduce(one_hot * info.valid[..., None]),
+        stats.accepted + reduce(one_hot * info.accepted[..., None]),
+        stats.overflow + jnp.sum(info.overflow),
+    )
+
+
+def _empty_stats():
+    return MoveStats(jnp.zeros(bb.NUM_MOVES), jnp.zeros(bb.NUM_MOVES), jnp.zeros(bb.NUM_MOVES), jnp.zeros(()))
+
+
+def init_states(problem: bb.Problem, board: Board, batch_shape: tuple[int, ...], config: bb.SamplerConfig) -> bb.ChainState:
+    """Chains ``batch_shape`` all started at ``board``."""
+    state = bb.init_state(problem, sanitise(board), config)
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, batch_shape + x.shape), state)
+
+
+def _anneal(key, problem, board, schedule, num_chains: int, config):
+    states = init_states(problem, board, (num_chains,), config)
+
+    def body(carry, inputs):
+        states, stats = carry
+        t, beta, k = inputs
+        states, info = blackboard_step(k, states, problem, jnp.full((num_chains,), beta, states.log_joint.dtype), config)
+        states = _maintain(t, states, problem, config, 1)
+        return (states, _accumulate(stats, info)), (states.log_joint, states.board.num_tables)
+
+    T = schedule.shape[0]
+    (states, stats), (lj, nt) = jax.lax.scan(body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T)))
+    # A final refresh makes the reported log-joints exact.
+    states = jax.vmap(lambda s: bb.refresh(problem, s))(states)
+    return RunResult(states, lj, nt, stats)
+
+
+anneal_jit = eqx.filter_jit(_anneal)
+
+
+def _check(problem: bb.Problem, board: Board, num_chains: int):
+    validate_board(board)
+    validate_shapelets(problem.shapelets)
+    if int(num_chains) < 1:
+        raise ValueError(f"num_chains must be >= 1, got {num_chains}")
+    if board.table_pose.ndim != 2:
+        raise ValueError(f"board must be a single board (no batch axes), got table_pose shape {board.table_pose.shape}")
+
+
+def anneal(key: PRNGKeyArray, problem: bb.Problem, board: Board, schedule: Float[Array, " T"], num_chains: int,
+           config: bb.SamplerConfig = bb.SamplerConfig()) -> RunResult:
+    """Annealed blackboard sampling: ``num_chains`` chains from ``board`` through the
+    inverse temperatures ``schedule`` (one move per chain per step)."""
+    _check(problem, board, num_chains)
+    schedule = jnp.asarray(schedule)
+    if schedule.ndim != 1 or not bool(jnp.all((schedule > 0) & jnp.isfinite(schedule))):
+        raise ValueError("schedule must be a 1-D array of positive inverse temperatures")
+    return anneal_jit(key, problem, board, schedule, int(num_chains), config)
+
+
+def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
+    R = ladder.shape[0]
+    states = init_states(problem, board, (R, num_chains), config)
+
+    def step(k, states, betas):
+        return blackboard_step(k, states, problem, betas, config, chain_axes=2)
+
+    # Refresh inside the step schedule via a counter carried in a closure-free way.
+    def step_with_maintenance(k, states_t, betas):
+        states, t = states_t
+        states, info = step(k, states, betas)
+        return (_maintain(t, states, problem, config, 2), t + 1), info
+
+    final, labels, infos, trace = run_tempered(
+        key, step_with_maintenance, lambda st: st[0].log_joint, (states, jnp.int32(0)), ladder, num_steps, swap_every
+    )
+    states = jax.vmap(jax.vmap(lambda s: bb.refresh(problem, s)))(final[0])
+    stats = _accumulate(_empty_stats(), infos)
+    nt = None
+    return RunResult(states, trace.log_target, jnp.zeros((num_steps, 1), jnp.int32) if nt is None else nt, stats, trace, labels)
+
+
+tempered_jit = eqx.filter_jit(_tempered)
+
+
+def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, ladder: Float[Array, " R"],
+                       num_chains: int, num_steps: int, swap_every: int = 10,
+                       config: bb.SamplerConfig = bb.SamplerConfig()) -> RunResult:
+    """Replica exchange over ``ladder`` (inverse temperatures, first = 1) with
+    ``num_chains`` independent ladders; neighbours swap every ``swap_every`` steps,
+    even and odd pairs alternating. ``log_joint_trace`` is ``[T, R, C]`` in rung order."""
+    _check(problem, board, num_chains)
+    ladder = jnp.asarray(ladder)
+    if ladder.ndim != 1 or not bool(jnp.all((ladder > 0) & (ladder <= 1))):
+        raise ValueError("ladder must be a 1-D array of inverse temperatures in (0, 1]")
+    if int(swap_every) < 1:
+        raise ValueError(f"swap_every must be >= 1, got {swap_every}")
+    return tempered_jit(key, problem, board, ladder, int(num_chains), int(num_steps), int(swap_every), config)
