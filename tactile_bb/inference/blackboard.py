@@ -43,7 +43,7 @@ class SamplerConfig(eqx.Module):
     """Static settings of the blackboard sampler."""
 
     acceptance: Literal["rjmcmc", "paper"] = eqx.field(static=True, default="rjmcmc")
-    move_probs: tuple[float, ...] = eqx.field(static=True, default=(0.2, 0.15, 0.15, 0.1, 0.25, 0.15))
+    move_probs: tuple[float | int, ...] = eqx.field(static=True, default=(0.2, 0.15, 0.15, 0.1, 0.25, 0.15))
     adopt_radius: float = eqx.field(static=True, default=0.6)
     scales: Q.ProposalScales = eqx.field(static=True, default=Q.ProposalScales())
     refresh_every: int = eqx.field(static=True, default=50)

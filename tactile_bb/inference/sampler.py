@@ -8,11 +8,13 @@ kernel is valid alone, so the random mixture keeps the target.
 
 from __future__ import annotations
 
+import collections
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference.tempering import TemperedTrace, run_tempered
@@ -113,7 +115,11 @@ def init_states(problem: bb.Problem, board: Board, batch_shape: tuple[int, ...],
     return jax.tree.map(lambda x: jnp.broadcast_to(x, batch_shape + x.shape), state)
 
 
-def _anneal(key, problem, board, schedule, num_chains: int, config):
+TRACE_COUNTS: collections.Counter = collections.Counter()  # how often each driver was traced
+
+
+def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace: bool = True):
+    TRACE_COUNTS["anneal"] += 1
     states = init_states(problem, board, (num_chains,), config)
 
     def body(carry, inputs):
@@ -121,16 +127,25 @@ def _anneal(key, problem, board, schedule, num_chains: int, config):
         t, beta, k = inputs
         states, info = blackboard_step(k, states, problem, jnp.full((num_chains,), beta, states.log_joint.dtype), config)
         states = _maintain(t, states, problem, config, 1)
+        if not record_trace:
+            return (states, _accumulate(stats, info)), None
         return (states, _accumulate(stats, info)), (states.log_joint, states.board.num_tables)
 
     T = schedule.shape[0]
-    (states, stats), (lj, nt) = jax.lax.scan(body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T)))
+    (states, stats), traces = jax.lax.scan(body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T)))
+    lj, nt = traces if record_trace else (jnp.zeros((0, num_chains)), jnp.zeros((0, num_chains), jnp.int32))
     # A final refresh makes the reported log-joints exact.
     states = jax.vmap(lambda s: bb.refresh(problem, s))(states)
     return RunResult(states, lj, nt, stats)
 
 
 anneal_jit = eqx.filter_jit(_anneal)
+
+
+@eqx.filter_jit
+def anneal_many_jit(keys, problems, board, schedule, num_chains: int, config, record_trace: bool = False):
+    """``_anneal`` vmapped over a batch of independent problems (poses, noise levels)."""
+    return jax.vmap(lambda k, p: _anneal(k, p, board, schedule, num_chains, config, record_trace))(keys, problems)
 
 
 def _check(problem: bb.Problem, board: Board, num_chains: int):
@@ -154,6 +169,7 @@ def anneal(key: PRNGKeyArray, problem: bb.Problem, board: Board, schedule: Float
 
 
 def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
+    TRACE_COUNTS["tempered"] += 1
     R = ladder.shape[0]
     states = init_states(problem, board, (R, num_chains), config)
 
@@ -171,11 +187,26 @@ def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap
     )
     states = jax.vmap(jax.vmap(lambda s: bb.refresh(problem, s)))(final[0])
     stats = _accumulate(_empty_stats(), infos)
-    nt = None
-    return RunResult(states, trace.log_target, jnp.zeros((num_steps, 1), jnp.int32) if nt is None else nt, stats, trace, labels)
+    num_tables = jnp.zeros((num_steps, 0), jnp.int32)  # not recorded for tempered runs
+    return RunResult(states, trace.log_target, num_tables, stats, trace, labels)
 
 
 tempered_jit = eqx.filter_jit(_tempered)
+
+
+def anneal_many(keys: Key[Array, " B"], problems: bb.Problem, board: Board, schedule: Float[Array, " T"], num_chains: int,
+                config: bb.SamplerConfig = bb.SamplerConfig(), record_trace: bool = False) -> RunResult:
+    """Independent annealed runs for a batch of problems (leading axis of ``keys`` and
+    of every leaf of ``problems``), all in one compiled call."""
+    validate_board(board)
+    if keys.ndim != 1:
+        raise ValueError(f"keys must be a 1-D batch of keys, got shape {keys.shape}")
+    batch = problems.shapelets.xy.shape[:-2]
+    if batch != keys.shape:
+        raise ValueError(f"problems batch shape {batch} does not match keys shape {keys.shape}")
+    if int(num_chains) < 1:
+        raise ValueError(f"num_chains must be >= 1, got {num_chains}")
+    return anneal_many_jit(keys, problems, board, jnp.asarray(schedule), int(num_chains), config, record_trace)
 
 
 def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, ladder: Float[Array, " R"],

@@ -46,7 +46,7 @@ def rung_of_state(state_of_rung: Int[Array, "R C"]) -> Int[Array, "R C"]:
     """Inverse permutation per column: which rung each state row sits on."""
     R = state_of_rung.shape[0]
     cols = jnp.broadcast_to(jnp.arange(state_of_rung.shape[1]), state_of_rung.shape)
-    return jnp.zeros_like(state_of_rung).at[state_of_rung, cols].set(jnp.broadcast_to(jnp.arange(R)[:, None], state_of_rung.shape))
+    return jnp.zeros_like(state_of_rung).at[state_of_rung, cols].set(jnp.broadcast_to(jnp.arange(R, dtype=state_of_rung.dtype)[:, None], state_of_rung.shape))
 
 
 def swap_rungs(
@@ -85,6 +85,7 @@ class TemperedTrace(eqx.Module):
     log_target: Float[Array, "T R C"]
     swap_accepts: Float[Array, " R-1"]
     swap_attempts: Float[Array, " R-1"]
+    recorded: object = None  # record(states) per step, in rung order, when asked for
 
 
 def run_tempered(
@@ -95,12 +96,14 @@ def run_tempered(
     ladder: Float[Array, " R"],
     num_steps: int,
     swap_every: int = 1,
+    record: Callable | None = None,
 ):
     """Generic parallel tempering driver (call inside ``jit``).
 
     ``step(key, states, betas) -> (states, info)`` advances every state ``[R, C, ...]``
     at its own inverse temperature ``betas [R, C]``; ``log_target(states) -> [R, C]``
-    gives the untempered log-density. Returns ``(states, state_of_rung, infos, trace)``
+    gives the untempered log-density; ``record(states)`` (leaves ``[R, C, ...]``), if
+    given, is traced per step in rung order. Returns ``(states, state_of_rung, infos, trace)``
     with ``infos`` stacked over steps.
     """
     R, C = ladder.shape[0], log_target(states).shape[1]
@@ -117,12 +120,14 @@ def run_tempered(
         labels = jnp.where(do_swap, new_labels, labels)
         accepts = accepts + jnp.where(do_swap, jnp.sum(acc, -1), 0)
         attempts = attempts + jnp.where(do_swap, att * C, 0)
-        energy = log_target(states)[labels, jnp.arange(C)[None]]
-        return (states, labels, accepts, attempts), (info, energy)
+        in_rung_order = lambda x: x[labels, jnp.arange(C)[None]]
+        energy = in_rung_order(log_target(states))
+        recorded = None if record is None else jax.tree.map(in_rung_order, record(states))
+        return (states, labels, accepts, attempts), (info, energy, recorded)
 
     zeros = jnp.zeros(max(R - 1, 0))
     keys = jax.random.split(key, num_steps)
-    (states, labels, accepts, attempts), (infos, energies) = jax.lax.scan(
+    (states, labels, accepts, attempts), (infos, energies, recorded) = jax.lax.scan(
         body, (states, state_of_rung, zeros, zeros), (jnp.arange(num_steps), keys)
     )
-    return states, labels, infos, TemperedTrace(energies, accepts, attempts)
+    return states, labels, infos, TemperedTrace(energies, accepts, attempts, recorded)

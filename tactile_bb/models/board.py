@@ -28,16 +28,16 @@ class Board(eqx.Module):
     leg_width)`` in dm; textures are dimensionless.
     """
 
-    table_pose: Float[Array, "K 3"]
-    table_size: Float[Array, "K 3"]
-    table_texture: Float[Array, " K"]
-    table_active: Bool[Array, " K"]
-    leg_pose: Float[Array, "M 3"]
-    leg_width: Float[Array, " M"]
-    leg_texture: Float[Array, " M"]
-    leg_parent: Int[Array, " M"]
-    leg_corner: Int[Array, " M"]
-    leg_active: Bool[Array, " M"]
+    table_pose: Float[Array, "*batch K 3"]
+    table_size: Float[Array, "*batch K 3"]
+    table_texture: Float[Array, "*batch K"]
+    table_active: Bool[Array, "*batch K"]
+    leg_pose: Float[Array, "*batch M 3"]
+    leg_width: Float[Array, "*batch M"]
+    leg_texture: Float[Array, "*batch M"]
+    leg_parent: Int[Array, "*batch M"]
+    leg_corner: Int[Array, "*batch M"]
+    leg_active: Bool[Array, "*batch M"]
 
     @property
     def max_tables(self) -> int:
@@ -154,10 +154,10 @@ class Shapelets(eqx.Module):
     ``texture`` dimensionless.
     """
 
-    xy: Float[Array, "S 2"]
-    theta: Float[Array, " S"]
-    texture: Float[Array, " S"]
-    mask: Bool[Array, " S"]
+    xy: Float[Array, "*batch S 2"]
+    theta: Float[Array, "*batch S"]
+    texture: Float[Array, "*batch S"]
+    mask: Bool[Array, "*batch S"]
 
     @property
     def capacity(self) -> int:

@@ -1,0 +1,47 @@
+"""Convergence diagnostics of runs, through ArviZ (rank-normalised R-hat, bulk ESS)."""
+
+from __future__ import annotations
+
+import arviz as az
+import numpy as np
+
+
+def ess(draws) -> float:
+    """Bulk effective sample size of scalar ``draws`` shaped ``[chains, steps]``."""
+    draws = np.asarray(draws, dtype=float)
+    if draws.ndim != 2:
+        raise ValueError(f"draws must have shape [chains, steps], got {draws.shape}")
+    return float(az.ess(az.convert_to_dataset({"x": draws}))["x"].item())
+
+
+def rhat(draws) -> float:
+    """Rank-normalised split R-hat of scalar ``draws`` shaped ``[chains, steps]``."""
+    draws = np.asarray(draws, dtype=float)
+    if draws.ndim != 2 or draws.shape[0] < 2:
+        raise ValueError(f"draws must have shape [chains >= 2, steps], got {draws.shape}")
+    return float(az.rhat(az.convert_to_dataset({"x": draws}))["x"].item())
+
+
+def run_diagnostics(result, burn_in: float = 0.5) -> dict[str, dict[str, float]]:
+    """R-hat and ESS of the log-joint and the number of tables of an annealed or
+    tempered run (after discarding the first ``burn_in`` fraction of steps), plus
+    acceptance per move and capacity overflows."""
+    if not 0 <= burn_in < 1:
+        raise ValueError(f"burn_in must lie in [0, 1), got {burn_in}")
+    out: dict[str, dict[str, float]] = {}
+    series = {"log_joint": np.asarray(result.log_joint_trace), "num_tables": np.asarray(result.num_tables_trace)}
+    for name, trace in series.items():
+        if trace.size == 0:
+            continue
+        if trace.ndim == 3:  # tempered: [T, R, C] -> the cold rung
+            trace = trace[:, 0, :]
+        trace = trace[int(burn_in * trace.shape[0]):].T  # [C, T]
+        if trace.shape[0] < 2 or trace.shape[1] < 4:
+            continue
+        out[name] = {"rhat": rhat(trace), "ess": ess(trace), "mean": float(trace.mean())}
+    out["acceptance"] = result.stats.acceptance()
+    out["overflow"] = {"count": float(np.asarray(result.stats.overflow))}
+    if result.tempered is not None:
+        acc, att = np.asarray(result.tempered.swap_accepts), np.asarray(result.tempered.swap_attempts)
+        out["swap_rate"] = {f"{r}-{r + 1}": float(a / t) if t else float("nan") for r, (a, t) in enumerate(zip(acc, att))}
+    return out

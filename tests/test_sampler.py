@@ -1,0 +1,213 @@
+import math
+
+import emcee
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import tactile_bb as tbb
+from tactile_bb.inference import (
+    TRACE_COUNTS, Problem, SamplerConfig, anneal, anneal_many, geometric_ladder, paper_schedule,
+    parallel_tempering, run_tempered, support_ok,
+)
+
+from tactile_bb.inference.diagnostics import ess, run_diagnostics
+
+from discrete_problem import MAX_LEGS, MAX_TABLES, canonical_from_board, enumerate_posterior, make_problem
+
+P = tbb.ModelParams.paper()
+FALSE_FAILURE = 1e-3  # per statistical test, at the fixed seeds below
+
+
+def _visit_counts(result, problem):
+    counts = {}
+    boards = result.states.board
+    for i in range(boards.table_pose.shape[0]):
+        key = canonical_from_board(jax.tree.map(lambda x: x[i], boards), problem)
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def _chi_square(counts, posterior, n):
+    keys = sorted(posterior, key=posterior.get, reverse=True)
+    expected = np.array([posterior[k] * n for k in keys])
+    observed = np.array([counts.get(k, 0) for k in keys])
+    assert sum(observed) == n, "the sampler visited a state outside the enumerated support"
+    big = expected >= 5  # pool the sparse tail into one bin
+    exp = np.append(expected[big], expected[~big].sum())
+    obs = np.append(observed[big], observed[~big].sum())
+    statistic = np.sum((obs - exp) ** 2 / exp)
+    return stats.chi2.sf(statistic, len(exp) - 1), len(exp)
+
+
+def _tv(counts, posterior, n):
+    return 0.5 * sum(abs(counts.get(k, 0) / n - posterior.get(k, 0.0)) for k in set(counts) | set(posterior))
+
+
+def test_rjmcmc_matches_enumerated_posterior_and_paper_rule_does_not():
+    """Independent final states of 2 000 chains against the exact P^0.5 over every
+    board of <= 2 tables and <= 3 legs on a discretised pose set."""
+    beta, num_chains = 0.5, 2000
+    problem = make_problem()
+    config = SamplerConfig(refresh_every=100)
+    posterior = enumerate_posterior(problem, config, beta)
+    empty = tbb.Board.empty(MAX_TABLES, MAX_LEGS)
+    schedule = jnp.full(3000, beta)
+    exact = anneal(jax.random.key(0), problem, empty, schedule, num_chains, config)
+    counts = _visit_counts(exact, problem)
+    p_value, bins = _chi_square(counts, posterior, num_chains)
+    assert bins >= 10
+    assert p_value > FALSE_FAILURE, f"chi-square p={p_value:.2e} over {bins} bins"
+    paper = anneal(jax.random.key(0), problem, empty, schedule, num_chains, SamplerConfig(acceptance="paper", refresh_every=100))
+    tv_exact, tv_paper = _tv(counts, posterior, num_chains), _tv(_visit_counts(paper, problem), posterior, num_chains)
+    print(f"total variation from the exact posterior: rjmcmc {tv_exact:.3f}, paper rule {tv_paper:.3f}")
+    # The paper's Gibbs rule ignores proposal densities; it lands far from P^beta.
+    assert tv_paper > 3 * tv_exact
+
+
+def test_same_key_same_result_and_compiles_once():
+    problem = make_problem()
+    empty = tbb.Board.empty(MAX_TABLES, MAX_LEGS)
+    config = SamplerConfig(refresh_every=7)
+    schedule = paper_schedule(5)
+    before = TRACE_COUNTS["anneal"]
+    a = anneal(jax.random.key(3), problem, empty, schedule, 8, config)
+    b = anneal(jax.random.key(3), problem, empty, schedule, 8, config)
+    shifted = eqx.tree_at(lambda p: p.shapelets.xy, problem, problem.shapelets.xy + 0.01)
+    c = anneal(jax.random.key(4), shifted, empty, schedule, 8, config)
+    assert TRACE_COUNTS["anneal"] - before == 1
+    np.testing.assert_array_equal(a.log_joint_trace, b.log_joint_trace)
+    assert not np.array_equal(np.asarray(a.log_joint_trace), np.asarray(c.log_joint_trace))
+
+
+def test_cached_log_joint_does_not_drift():
+    rng = np.random.default_rng(0)
+    from tactile_bb.models.synthetic import random_scene
+    board, shapelets = random_scene(rng, max_tables=4, max_legs=16, num_tables=1, num_shapelets=7)
+    problem = Problem.around(P, shapelets)
+    config = SamplerConfig(refresh_every=10**6, support="full")  # never refreshed inside the run
+    result = jax.jit(lambda k: tbb.inference.sampler._anneal(k, problem, tbb.Board.empty(4, 16), jnp.ones(3000), 4, config, False).states)(jax.random.key(1))
+    # _anneal refreshes at the end; compare that with the incremental value it replaced.
+    raw = jax.jit(lambda k: jax.lax.scan(
+        lambda s, kk: (tbb.inference.blackboard_step(kk, s, problem, jnp.ones(4), config)[0], None),
+        tbb.inference.init_states(problem, tbb.Board.empty(4, 16), (4,), config), jax.random.split(k, 3000))[0])(jax.random.key(1))
+    full = jax.vmap(lambda b: tbb.log_joint(P, b, shapelets))(raw.board)
+    np.testing.assert_allclose(raw.log_joint, full, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(raw.cause_sums, jax.vmap(lambda b: tbb.shapelet_cause_sums(P, b, shapelets))(raw.board), rtol=1e-9)
+    assert np.all(np.isfinite(np.asarray(result.log_joint)))
+
+
+def test_each_tempering_rung_targets_its_tempered_density():
+    """1-D bimodal target: the mass right of zero on each rung matches the exact
+    tempered value within 4 Monte Carlo standard errors (ESS from ArviZ)."""
+    def log_density(x):
+        return jnp.logaddexp(jnp.log(0.8) - 0.5 * ((x - 2) / 0.5) ** 2, jnp.log(0.2) - 0.5 * ((x + 2) / 0.5) ** 2)
+
+    ladder = geometric_ladder(4, 0.2)
+    num_chains, num_steps = 64, 6000
+
+    def step(key, x, betas):
+        k1, k2 = jax.random.split(key)
+        proposal = x + 0.8 * jax.random.normal(k1, x.shape)
+        log_alpha = betas * (log_density(proposal) - log_density(x))
+        accept = jnp.log(jax.random.uniform(k2, x.shape)) < log_alpha
+        return jnp.where(accept, proposal, x), accept
+
+    x0 = jnp.zeros((4, num_chains))
+    run = jax.jit(lambda k: run_tempered(k, step, log_density, x0, ladder, num_steps, swap_every=5, record=lambda x: x))
+    _, _, _, trace = run(jax.random.key(7))
+    samples = np.asarray(trace.recorded)[1000:]  # [T, R, C] in rung order
+    grid = np.linspace(-8, 8, 20001)
+    for r, beta in enumerate(np.asarray(ladder)):
+        dens = np.exp(beta * np.asarray(log_density(grid)))
+        exact = dens[grid > 0].sum() / dens.sum()
+        right = (samples[:, r, :] > 0).astype(float)  # [T, C]
+        ess_right = ess(right.T)
+        mcse = math.sqrt(exact * (1 - exact) / ess_right)
+        assert abs(right.mean() - exact) < 4 * mcse, (r, right.mean(), exact, ess_right)
+    assert np.all(np.asarray(trace.swap_accepts) > 0)
+
+
+def _fixed_structure_scene():
+    """One table, its four legs, two shapelets on each of three legs."""
+    table = np.array([0.0, 0.0, 0.2])
+    corners = np.asarray(tbb.geometry.rect_corners(jnp.asarray(table), 6.0, 4.0))
+    legs = [(*c, 0.2, 0, i) for i, c in enumerate(corners)]
+    rows = []
+    for c in corners[:3]:
+        for m in (0, 1):
+            n = 0.2 + m * math.pi / 2 + (math.pi if c[0] < 0 else 0.0)
+            rows.append((c[0] + 0.25 * math.cos(n), c[1] + 0.25 * math.sin(n), n))
+    board = tbb.Board.from_lists([tuple(table)], legs, max_tables=2, max_legs=6)
+    return board, tbb.Shapelets.from_list(rows[:6])
+
+
+def test_table_pose_marginal_matches_emcee():
+    """Structure fixed (pose moves only): our walk moves and emcee sample the same
+    15-dimensional density; table-pose means agree within 4 combined MCSEs."""
+    board, shapelets = _fixed_structure_scene()
+    problem = Problem.around(P, shapelets)
+    walk_only = SamplerConfig(move_probs=(0, 0, 0, 0, 0.8, 0.2), refresh_every=500)
+    num_chains, num_steps = 32, 20000
+
+    @jax.jit
+    def record(key):
+        states = tbb.inference.init_states(problem, board, (num_chains,), walk_only)
+
+        def body(s, k):
+            s, _ = tbb.inference.blackboard_step(k, s, problem, jnp.ones(num_chains), walk_only)
+            return s, s.board.table_pose[:, 0]
+
+        return jax.lax.scan(body, states, jax.random.split(key, num_steps))[1]
+
+    ours = np.asarray(record(jax.random.key(11)))[4000::4]  # [T, C, 3]
+    active = np.flatnonzero(np.asarray(board.leg_active))
+
+    @jax.jit
+    def log_prob(theta):
+        def one(t):
+            b = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board,
+                            (board.table_pose.at[0].set(t[:3]), board.leg_pose.at[active].set(t[3:].reshape(-1, 3))))
+            return jnp.where(support_ok(problem, walk_only, b), tbb.log_joint(P, b, shapelets), -jnp.inf)
+        return jax.vmap(one)(theta)
+
+    start = np.concatenate([np.asarray(board.table_pose[0]), np.asarray(board.leg_pose[active]).ravel()])
+    rng = np.random.default_rng(5)
+    walkers = 64
+    p0 = start + 1e-3 * rng.normal(size=(walkers, start.size))
+    sampler = emcee.EnsembleSampler(walkers, start.size, lambda x: np.asarray(log_prob(jnp.asarray(x))), vectorize=True)
+    sampler._random = np.random.mtrand.RandomState(5)
+    sampler.run_mcmc(p0, 6000, progress=False)
+    theirs = sampler.get_chain(discard=2000)[:, :, :3]  # [T, W, 3]
+    for d in range(3):
+        a, b = ours[:, :, d], theirs[:, :, d]
+        mcse_a = a.std() / math.sqrt(ess(a.T))
+        # emcee's walkers are not independent chains: use its autocorrelation time.
+        tau = float(emcee.autocorr.integrated_time(b.mean(1), quiet=True)[0])
+        mcse_b = b.std() / math.sqrt(b.shape[0] / tau * 1.0) / math.sqrt(1.0)
+        assert abs(a.mean() - b.mean()) < 4 * math.hypot(mcse_a, mcse_b), (d, a.mean(), b.mean(), mcse_a, mcse_b)
+
+
+def test_map_recovers_clean_table_in_95_of_100_seeds():
+    """Noiseless shapelets from three legs: the best of 16 annealed chains finds the
+    table within sigma_p and 0.05 rad (modulo its half-turn symmetry)."""
+    board, shapelets = _fixed_structure_scene()
+    problem = Problem.around(P, shapelets)
+    schedule = jnp.concatenate([paper_schedule(40), 1.0 / jnp.geomspace(1.0, 0.05, 800)])
+    seeds = 100
+    problems = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), problem)
+    result = anneal_many(jax.random.split(jax.random.key(0), seeds), problems, tbb.Board.empty(4, 16), schedule, 16)
+    best = np.argmax(np.asarray(result.states.map_log_joint), -1)
+    hits = 0
+    for s in range(seeds):
+        b = jax.tree.map(lambda x: x[s, best[s]], result.states.map_board)
+        for pose in np.asarray(b.table_pose)[np.asarray(b.table_active)]:
+            err_xy = math.hypot(pose[0], pose[1])
+            err_theta = abs((pose[2] - 0.2 + math.pi / 2) % math.pi - math.pi / 2)
+            if err_xy < float(P.sigma_p) and err_theta < 0.05:
+                hits += 1
+                break
+    assert hits >= 95, hits
