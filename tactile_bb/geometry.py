@@ -82,20 +82,24 @@ def rects_overlap(
     pose_b: Float[ArrayLike, "3"],
     size_b: Float[ArrayLike, "2"],
 ) -> Bool[Array, ""]:
-    """Whether two oriented rectangles overlap with positive area (separating axes)."""
+    """Whether two oriented rectangles overlap with positive area (separating axes).
+
+    Written on the relative heading phi = theta_b - theta_a: each rectangle's
+    projection radius on the other's axes needs only |cos phi| and |sin phi|."""
     pose_a, pose_b = jnp.asarray(pose_a), jnp.asarray(pose_b)
-    size_a, size_b = jnp.asarray(size_a), jnp.asarray(size_b)
-    axes_a = rotation(pose_a[2])  # columns are the rectangle's axes
-    axes_b = rotation(pose_b[2])
-    axes = jnp.concatenate([axes_a.T, axes_b.T], 0)  # [4, 2] unit vectors
-    centre_gap = pose_b[:2] - pose_a[:2]
-
-    def half_extent(axes_r, size):
-        # Projection radius of a rectangle on each test axis.
-        return jnp.abs(axes @ axes_r[:, 0]) * size[0] / 2 + jnp.abs(axes @ axes_r[:, 1]) * size[1] / 2
-
-    gap = jnp.abs(axes @ centre_gap)
-    return jnp.all(gap < half_extent(axes_a, size_a) + half_extent(axes_b, size_b))
+    half_a, half_b = jnp.asarray(size_a) / 2, jnp.asarray(size_b) / 2
+    ca, sa = jnp.cos(pose_a[2]), jnp.sin(pose_a[2])
+    phi = pose_b[2] - pose_a[2]
+    cp, sp = jnp.cos(phi), jnp.sin(phi)
+    acp, asp = jnp.abs(cp), jnp.abs(sp)
+    dx, dy = pose_b[0] - pose_a[0], pose_b[1] - pose_a[1]
+    gx, gy = ca * dx + sa * dy, -sa * dx + ca * dy  # gap in a's frame
+    hx, hy = cp * gx + sp * gy, -sp * gx + cp * gy  # gap in b's frame
+    on_a = (jnp.abs(gx) < half_a[0] + acp * half_b[0] + asp * half_b[1]) & (
+        jnp.abs(gy) < half_a[1] + asp * half_b[0] + acp * half_b[1])
+    on_b = (jnp.abs(hx) < half_b[0] + acp * half_a[0] + asp * half_a[1]) & (
+        jnp.abs(hy) < half_b[1] + asp * half_a[0] + acp * half_a[1])
+    return on_a & on_b
 
 
 def point_in_rect(point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"], size: Float[ArrayLike, "2"]) -> Bool[Array, ""]:

@@ -198,8 +198,8 @@ def test_map_recovers_clean_table_in_95_of_100_seeds():
     problem = Problem.around(P, shapelets)
     schedule = jnp.concatenate([paper_schedule(40), 1.0 / jnp.geomspace(1.0, 0.05, 800)])
     seeds = 100
-    problems = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), problem)
-    result = anneal_many(jax.random.split(jax.random.key(0), seeds), problems, tbb.Board.empty(4, 16), schedule, 16)
+    batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), (problem.shapelets, problem.domain))
+    result = anneal_many(jax.random.split(jax.random.key(0), seeds), P, *batched, tbb.Board.empty(4, 16), schedule, 16)
     best = np.argmax(np.asarray(result.states.map_log_joint), -1)
     hits = 0
     for s in range(seeds):

@@ -33,6 +33,8 @@ class ProposalScales(eqx.Module):
     walk_table_xy: float = eqx.field(static=True, default=0.1)
     walk_table_theta: float = eqx.field(static=True, default=0.03)
     uniform_weight: float = eqx.field(static=True, default=0.1)  # births uniform over the domain
+    corner_boost: float = eqx.field(static=True, default=2.0)  # log-weight per corner a table would fill
+    corner_radius: float = eqx.field(static=True, default=0.6)
 
 
 def in_domain(pose, domain: Float[Array, "4"]) -> Bool[Array, ""]:
@@ -151,13 +153,31 @@ def _nearest(poses, candidates):
     return jnp.argmin(gap, -1)
 
 
+def table_component_log_weights(board: Board, orphan, table_size, scales: ProposalScales) -> Float[Array, "M 4 4"]:
+    """Data-driven ("Hough-like") weights of the table proposal's components
+    (orphan leg j at corner c, quarter turn q): ``corner_boost`` per corner of the
+    resulting table that another orphan already fills; -inf for legs with parents."""
+    means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
+    corners = jax.vmap(jax.vmap(jax.vmap(lambda m: rect_corners(m, table_size[0], table_size[1]))))(means)  # [M,4,4,4,2]
+    dist = jnp.linalg.norm(corners[..., None, :] - board.leg_pose[:, :2], axis=-1)  # [M,4,4,4corners,M]
+    filled = jnp.any((dist < scales.corner_radius) & orphan, -1)  # [M,4,4,4]
+    return jnp.where(orphan[:, None, None], scales.corner_boost * jnp.sum(filled, -1), -jnp.inf)
+
+
+def _component_log_probs(board, orphan, table_size, scales):
+    log_w = table_component_log_weights(board, orphan, table_size, scales)
+    return log_w - jax.nn.logsumexp(log_w)
+
+
 def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
                  table_candidates=None):
     """Pose of a table proposed by an orphan leg at one of its corners, Q(pa(L) | L),
-    mixed with a uniform pose (over the domain, or over the candidates)."""
-    k_leg, k_cq, k_noise, k_mix, k_uniform = jax.random.split(key, 5)
-    j, _ = choose(k_leg, orphan)
-    cq = jax.random.randint(k_cq, (2,), 0, 4)
+    components weighted by the other corners they would fill, mixed with a uniform
+    pose (over the domain, or over the candidates)."""
+    k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
+    log_p = _component_log_probs(board, orphan, table_size, scales).reshape(-1)
+    flat = jax.random.categorical(k_pick, jnp.where(jnp.any(orphan), log_p, 0.0))
+    j, cq = flat // 16, jnp.stack([(flat // 4) % 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
     use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~jnp.any(orphan)
     if table_candidates is not None:
@@ -173,16 +193,15 @@ def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scale
 
 def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
                 table_candidates=None):
-    """Log density of ``sample_table`` at ``pose``: a mixture over (leg, corner,
-    quarter) and the uniform component."""
-    n_orphans = jnp.maximum(jnp.sum(orphan), 1)
+    """Log density of ``sample_table`` at ``pose``: the weighted mixture over (leg,
+    corner, quarter) and the uniform component."""
     weight = jnp.where(jnp.any(orphan), scales.uniform_weight, 1.0)
+    log_p = _component_log_probs(board, orphan, table_size, scales)  # [M, 4, 4]
     means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
     if table_candidates is not None:
         is_candidate = _matches(pose, table_candidates).any()
         hit = _nearest(means, table_candidates) == _nearest(pose, table_candidates)
-        count = jnp.sum(hit & orphan[:, None, None])
-        data = jnp.where(is_candidate, count / (16.0 * n_orphans), 0.0)
+        data = jnp.where(is_candidate & jnp.any(orphan), jnp.sum(jnp.where(hit, jnp.exp(log_p), 0.0)), 0.0)
         uniform = jnp.where(is_candidate, 1.0 / table_candidates.shape[0], 0.0)
         return jnp.log((1 - weight) * data + weight * uniform)
     d_theta = wrap_angle(pose[2] - means[..., 2])
@@ -191,9 +210,7 @@ def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scale
     rotated = rotation(pose[2]) @ offset.T  # [2, c]
     centre_mean = board.leg_pose[:, None, :2] - rotated.T[None]  # [M, c, 2]
     log_xy = jnp.sum(_log_normal(pose[:2], centre_mean, scales.table_xy), -1)  # [M, c]
-    per = log_theta + log_xy[:, :, None]
-    per = jnp.where(orphan[:, None, None], per, -jnp.inf)
-    log_data = jax.nn.logsumexp(per) - jnp.log(16.0 * n_orphans)
+    log_data = jax.nn.logsumexp(log_p + log_theta + log_xy[:, :, None])
     mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + _log_uniform(pose, domain))
     return jnp.where(jnp.any(orphan), mixed, _log_uniform(pose, domain))
 

@@ -66,9 +66,14 @@ def sanitise(board: Board) -> Board:
 
 
 def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Problem, betas, config: bb.SamplerConfig,
-                    chain_axes: int = 1):
-    """One move for every chain; ``states`` and ``betas`` carry ``chain_axes`` leading axes."""
+                    chain_axes: int = 1, move_key: PRNGKeyArray | None = None):
+    """One move for every chain; ``states`` and ``betas`` carry ``chain_axes`` leading axes.
+
+    The move type comes from ``move_key`` (default: from ``key``). Batched runs must
+    pass a key shared by the whole batch: a move type that differs across a ``vmap``
+    turns ``lax.switch`` into every kernel at once."""
     k_move, k_chains = jax.random.split(key)
+    k_move = k_move if move_key is None else move_key
     probs = jnp.asarray(config.move_probs) / sum(config.move_probs)
     move = jax.random.choice(k_move, bb.NUM_MOVES, p=probs)
     batch_shape = betas.shape
@@ -118,21 +123,24 @@ def init_states(problem: bb.Problem, board: Board, batch_shape: tuple[int, ...],
 TRACE_COUNTS: collections.Counter = collections.Counter()  # how often each driver was traced
 
 
-def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace: bool = True):
+def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace: bool = True, move_key=None):
     TRACE_COUNTS["anneal"] += 1
     states = init_states(problem, board, (num_chains,), config)
+    T = schedule.shape[0]
+    move_keys = jax.random.split(jax.random.fold_in(key, 1) if move_key is None else move_key, T)
 
     def body(carry, inputs):
         states, stats = carry
-        t, beta, k = inputs
-        states, info = blackboard_step(k, states, problem, jnp.full((num_chains,), beta, states.log_joint.dtype), config)
+        t, beta, k, k_move = inputs
+        betas = jnp.full((num_chains,), beta, states.log_joint.dtype)
+        states, info = blackboard_step(k, states, problem, betas, config, move_key=k_move)
         states = _maintain(t, states, problem, config, 1)
         if not record_trace:
             return (states, _accumulate(stats, info)), None
         return (states, _accumulate(stats, info)), (states.log_joint, states.board.num_tables)
 
-    T = schedule.shape[0]
-    (states, stats), traces = jax.lax.scan(body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T)))
+    (states, stats), traces = jax.lax.scan(
+        body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T), move_keys))
     lj, nt = traces if record_trace else (jnp.zeros((0, num_chains)), jnp.zeros((0, num_chains), jnp.int32))
     # A final refresh makes the reported log-joints exact.
     states = jax.vmap(lambda s: bb.refresh(problem, s))(states)
@@ -143,9 +151,14 @@ anneal_jit = eqx.filter_jit(_anneal)
 
 
 @eqx.filter_jit
-def anneal_many_jit(keys, problems, board, schedule, num_chains: int, config, record_trace: bool = False):
-    """``_anneal`` vmapped over a batch of independent problems (poses, noise levels)."""
-    return jax.vmap(lambda k, p: _anneal(k, p, board, schedule, num_chains, config, record_trace))(keys, problems)
+def anneal_many_jit(keys, params, shapelets, domains, board, schedule, num_chains: int, config, record_trace: bool = False):
+    """``_anneal`` vmapped over a batch of independent problems (poses, seeds)."""
+    def one(k, sh, dom, move_key):
+        return _anneal(k, bb.Problem(params, sh, dom), board, schedule, num_chains, config, record_trace, move_key)
+
+    # One move sequence for the whole batch keeps lax.switch to a single kernel per step.
+    shared = jax.random.fold_in(keys[0], 7)
+    return jax.vmap(one, in_axes=(0, 0, 0, None))(keys, shapelets, domains, shared)
 
 
 def _check(problem: bb.Problem, board: Board, num_chains: int):
@@ -194,19 +207,21 @@ def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap
 tempered_jit = eqx.filter_jit(_tempered)
 
 
-def anneal_many(keys: Key[Array, " B"], problems: bb.Problem, board: Board, schedule: Float[Array, " T"], num_chains: int,
-                config: bb.SamplerConfig = bb.SamplerConfig(), record_trace: bool = False) -> RunResult:
-    """Independent annealed runs for a batch of problems (leading axis of ``keys`` and
-    of every leaf of ``problems``), all in one compiled call."""
+def anneal_many(keys: Key[Array, " B"], params, shapelets, domains: Float[Array, "B 4"], board: Board,
+                schedule: Float[Array, " T"], num_chains: int, config: bb.SamplerConfig = bb.SamplerConfig(),
+                record_trace: bool = False) -> RunResult:
+    """Independent annealed runs for a batch of problems sharing ``params``: one per
+    entry of ``keys``, of the shapelet queues ``shapelets [B, S]`` and of ``domains``;
+    all in one compiled call. Results carry a leading batch axis."""
     validate_board(board)
     if keys.ndim != 1:
         raise ValueError(f"keys must be a 1-D batch of keys, got shape {keys.shape}")
-    batch = problems.shapelets.xy.shape[:-2]
-    if batch != keys.shape:
-        raise ValueError(f"problems batch shape {batch} does not match keys shape {keys.shape}")
+    batch = shapelets.xy.shape[:-2]
+    if batch != keys.shape or domains.shape != keys.shape + (4,):
+        raise ValueError(f"shapelets batch {batch} and domains {domains.shape} must match keys {keys.shape}")
     if int(num_chains) < 1:
         raise ValueError(f"num_chains must be >= 1, got {num_chains}")
-    return anneal_many_jit(keys, problems, board, jnp.asarray(schedule), int(num_chains), config, record_trace)
+    return anneal_many_jit(keys, params, shapelets, domains, board, jnp.asarray(schedule), int(num_chains), config, record_trace)
 
 
 def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, ladder: Float[Array, " R"],

@@ -1,0 +1,209 @@
+"""The one benchmark runner: ``python benchmarks/run.py [--only NAME] [--quick]``.
+
+Prints a table and merges its rows into ``benchmarks/results.json`` (rows keyed by
+name, device and batch) and ``benchmarks/RESULTS.md``. Ratios are taken between
+rows measured side by side in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+import tactile_bb as tbb  # noqa: E402
+from tactile_bb.inference import Problem, SamplerConfig, init_states  # noqa: E402
+from tactile_bb.inference.reference import reference_sampler  # noqa: E402
+from tactile_bb.inference.sampler import _anneal  # noqa: E402
+from tactile_bb.models import delta_leg, leg_row, log_joint, shapelet_cause_sums  # noqa: E402
+from tactile_bb.models.synthetic import random_scene  # noqa: E402
+
+PAPER_SIZES = dict(max_tables=16, max_legs=64, capacity=7)
+
+
+def device_name() -> str:
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        cpu = platform.processor() or "cpu"
+        try:
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+        import os
+        return f"CPU {cpu} ({os.cpu_count()} cores)"
+    return f"{dev.platform.upper()} {dev.device_kind}"
+
+
+def timed(fn, *args, repeats=5, min_time=0.2):
+    """Best wall time of ``fn(*args)`` (blocking), after one warm-up call."""
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while True:
+            jax.block_until_ready(fn(*args))
+            n += 1
+            elapsed = time.perf_counter() - start
+            if elapsed > min_time:
+                break
+        best = min(best, elapsed / n)
+    return best
+
+
+def batch_scenes(n, seed=0):
+    rng = np.random.default_rng(seed)
+    scenes = [random_scene(rng, num_tables=12, num_orphans=8, **PAPER_SIZES) for _ in range(min(n, 64))]
+    scenes = [scenes[i % len(scenes)] for i in range(n)]
+    boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in scenes])
+    shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in scenes])
+    return boards, shapelets
+
+
+def bench_logdensity(batches, quick):
+    params = tbb.ModelParams.paper()
+    rows = []
+    # Chunked so that the pairwise-overlap intermediates of big batches fit in memory.
+    full = jax.jit(lambda boards, shapelets: jax.lax.map(lambda bs: log_joint(params, *bs), (boards, shapelets),
+                                                          batch_size=min(boards.table_pose.shape[0], 256)))
+
+    def local_fn(b, s, sums, j, rows_new):
+        return delta_leg(params, b, s, sums, j, rows_new)[0]
+
+    local = jax.jit(jax.vmap(local_fn))
+    for n in batches:
+        boards, shapelets = batch_scenes(n)
+        sums = jax.vmap(lambda b, s: shapelet_cause_sums(params, b, s))(boards, shapelets)
+        j = jnp.arange(n) % 48
+        new = jax.vmap(lambda b, jj: leg_row(b, jj))(boards, j)
+        new = tbb.LegRow(new.pose + 0.05, new.width, new.texture, new.parent, new.corner, new.active)
+        t_full = timed(full, boards, shapelets, repeats=2 if quick else 5)
+        t_local = timed(local, boards, shapelets, sums, j, new, repeats=2 if quick else 5)
+        yield ("logdensity_full", n, n / t_full, "evaluations/s")
+        yield ("logdensity_local", n, n / t_local, "evaluations/s")
+
+
+def sampler_problem():
+    rng = np.random.default_rng(1)
+    board, shapelets = random_scene(rng, num_tables=3, num_orphans=2, **PAPER_SIZES)
+    params = tbb.ModelParams.paper()
+    return Problem.around(params, shapelets), board
+
+
+def bench_sampler(chains, quick):
+    problem, board = sampler_problem()
+    config = SamplerConfig()
+    steps = 200 if quick else 500
+    for n in chains:
+        run = jax.jit(lambda k: _anneal(k, problem, board, jnp.ones(steps), n, config, False).states.log_joint)
+        t = timed(run, jax.random.key(0), repeats=2 if quick else 3, min_time=0.0)
+        yield ("sampler_proposals", n, n * steps / t, "proposals/s")
+    rng = np.random.default_rng(0)
+    ref_steps = 100 if quick else 300
+    start = time.perf_counter()
+    reference_sampler(rng, problem.params, board, problem.shapelets, ref_steps)
+    elapsed = time.perf_counter() - start
+    yield ("sampler_reference_proposals", 1, ref_steps / elapsed, "proposals/s")
+
+
+def bench_map(quick):
+    from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.sim.arena import paper_arena
+
+    arena = paper_arena()
+    settings = MappingSettings.fast() if quick else MappingSettings()
+    start = time.perf_counter()
+    run_mapping(arena, "realistic", seed=0, settings=settings)
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    run_mapping(arena, "realistic", seed=1, settings=settings)
+    second = time.perf_counter() - start
+    return [("map_400_poses", 400, second, "s"), ("map_400_poses_compile", 400, max(first - second, 0.0), "s")]
+
+
+BENCHES = {
+    "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
+    "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
+    "map": bench_map,
+}
+
+
+def versions():
+    out = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "numpy", "equinox", "optimistix", "mujoco", "mujoco-mjx"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def write_results(new_rows, device):
+    path = HERE / "results.json"
+    rows = json.loads(path.read_text()) if path.exists() else []
+    keys = {(r["name"], r["device"], r["batch"]) for r in new_rows}
+    rows = [r for r in rows if (r["name"], r["device"], r["batch"]) not in keys] + new_rows
+    rows.sort(key=lambda r: (r["device"], r["name"], r["batch"]))
+    path.write_text(json.dumps(rows, indent=1) + "\n")
+    lines = ["# Benchmark results", "", "Written by `python benchmarks/run.py`; every number below was measured by it.", ""]
+    for dev in sorted({r["device"] for r in rows}):
+        dev_rows = [r for r in rows if r["device"] == dev]
+        first = dev_rows[0]
+        lines += [f"## {dev}", "", f"Measured {first['date']}; versions: "
+                  + ", ".join(f"{k} {v}" for k, v in first["versions"].items()), "",
+                  "| benchmark | batch | value | unit |", "|---|---:|---:|---|"]
+        for r in dev_rows:
+            lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} |")
+        by = {(r["name"], r["batch"]): r["value"] for r in dev_rows}
+        ratios = []
+        for n in (1, 64, 1024, 8192):
+            if ("logdensity_local", n) in by and ("logdensity_full", n) in by:
+                ratios.append(f"local / full log-density at batch {n}: {by[('logdensity_local', n)] / by[('logdensity_full', n)]:.1f}x")
+        ref = by.get(("sampler_reference_proposals", 1))
+        for n in (1, 1024, 8192):
+            if ref and ("sampler_proposals", n) in by:
+                ratios.append(f"sampler at {n} chains / NumPy reference: {by[('sampler_proposals', n)] / ref:.0f}x")
+        if ratios:
+            lines += ["", "Ratios (same run, same device):", ""] + [f"- {x}" for x in ratios]
+        lines.append("")
+    notes = HERE / "NOTES.md"
+    if notes.exists():
+        lines += [notes.read_text()]
+    (HERE / "RESULTS.md").write_text("\n".join(lines))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--only", choices=sorted(BENCHES), action="append", help="run only these benchmarks")
+    parser.add_argument("--quick", action="store_true", help="fewer batches and repeats")
+    parser.add_argument("--no-write", action="store_true", help="print only")
+    args = parser.parse_args(argv)
+    device = device_name()
+    date = datetime.date.today().isoformat()
+    vers = versions()
+    rows = []
+    for name in args.only or list(BENCHES):
+        for bench, batch, value, unit in BENCHES[name](args.quick):
+            row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
+            rows.append(row)
+            print(f"{bench:32s} {batch:>6d} {value:14.4g} {unit}", flush=True)
+    if not args.no_write:
+        write_results(rows, device)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""The paper's mapping experiment: poses -> contacts -> shapelet queues -> per-pose MAP
+tables (all poses in one compiled call) -> optional polish -> scores.
+
+Each pose is an independent inference problem over the 7 most recent shapelets along
+the trajectory (MODEL.md section 6); results come back as plain data
+(``MappingResult``) for plots, CLIs and sweeps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
+from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, log_joint
+from tactile_bb.params import ModelParams
+from tactile_bb.sim.arena import Arena, pose_grid
+from tactile_bb.sim.contacts import NoiseModel, Robot, noise_preset, noisy_shapelets, queue_indices, whisker_contacts
+
+
+@dataclass(frozen=True)
+class MappingSettings:
+    """Sampler and scoring settings of a mapping run (lengths in dm, angles in rad).
+
+    The schedule is the paper's (T = 7.5 - 0.5 t down to 1, ``steps_per_level`` moves per
+    chain at each level) followed by ``cold_steps`` moves cooling geometrically to
+    ``t_cold``, which lets the exact (``rjmcmc``) chains settle into the MAP."""
+
+    num_chains: int = 4
+    steps_per_level: int = 10
+    cold_steps: int = 300
+    t_cold: float = 0.05
+    max_tables: int = 4
+    max_legs: int = 16
+    acceptance: str = "rjmcmc"
+    polish: bool = True
+    match_distance: float = 1.0
+    match_angle: float = 0.25
+    wall_distance: float = 4.0
+    grid: tuple[int, int, int] = (10, 10, 4)
+
+    def __post_init__(self):
+        for name in ("num_chains", "steps_per_level", "max_tables", "max_legs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"MappingSettings.{name} must be >= 1, got {getattr(self, name)}")
+        if self.acceptance not in ("rjmcmc", "paper"):
+            raise ValueError(f"MappingSettings.acceptance must be 'rjmcmc' or 'paper', got {self.acceptance!r}")
+
+    @classmethod
+    def fast(cls, **kw) -> "MappingSettings":
+        """A cheap setting for tests and notebooks."""
+        return cls(**{"num_chains": 2, "steps_per_level": 8, "cold_steps": 80, **kw})
+
+    def schedule(self) -> jnp.ndarray:
+        cold = 1.0 / np.geomspace(1.0, self.t_cold, self.cold_steps) if self.cold_steps else np.zeros(0)
+        return jnp.concatenate([paper_schedule(self.steps_per_level), jnp.asarray(cold)])
+
+    def sampler_config(self) -> SamplerConfig:
+        return SamplerConfig.paper() if self.acceptance == "paper" else SamplerConfig()
+
+
+@dataclass
+class MappingResult:
+    """Everything a mapping run produced, as NumPy data."""
+
+    arena: Arena
+    noise: NoiseModel
+    seed: int
+    poses: np.ndarray  # [P, 3]
+    shapelet_xy: np.ndarray  # [P, 7, 2]
+    shapelet_theta: np.ndarray  # [P, 7]
+    shapelet_mask: np.ndarray  # [P, 7]
+    shapelet_obj: np.ndarray  # [P, 7] leg index or -1 - wall index
+    tables: np.ndarray  # [P, K, 3] MAP tables (polished if asked)
+    tables_active: np.ndarray  # [P, K]
+    raw_tables: np.ndarray  # [P, K, 3] before polishing
+    map_log_joint: np.ndarray  # [P]
+    overflow: int
+    runtime_s: float
+    settings: MappingSettings
+    metrics: dict = field(default_factory=dict)
+
+    def map_tables(self) -> list[dict]:
+        """Every per-pose MAP table as ``{"x", "y", "theta", "pose"}``."""
+        out = []
+        for p, k in zip(*np.nonzero(self.tables_active)):
+            x, y, th = self.tables[p, k]
+            out.append({"x": float(x), "y": float(y), "theta": float(th), "pose": int(p)})
+        return out
+
+
+def simulate_shapelets(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot()):
+    """Contacts at every pose and the shapelet queue each pose sees."""
+    legs = jnp.asarray(arena.leg_poses())
+    walls = jnp.asarray(np.asarray(arena.walls, float))
+    contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs, arena.leg_width, walls)
+    xy, theta = noisy_shapelets(key, contacts, noise.sigma_r, noise.sigma_theta)
+    touched = np.asarray(contacts.touched)
+    idx, mask = queue_indices(touched, QUEUE_LENGTH)
+    flat = lambda a: np.asarray(a).reshape((-1,) + np.asarray(a).shape[2:])
+    return flat(xy)[idx], flat(theta)[idx], mask, flat(contacts.obj)[idx], contacts
+
+
+def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets) -> Board:
+    """Structure fixed, maximise the log-joint over every active pose (BFGS, optimistix)."""
+    def one(board, sh):
+        def loss(y, _):
+            b = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, y)
+            return -log_joint(params, b, sh)
+
+        y0 = (board.table_pose, board.leg_pose)
+        sol = optx.minimise(loss, optx.BFGS(rtol=1e-6, atol=1e-6), y0, max_steps=200, throw=False)
+        better = loss(sol.value, None) <= loss(y0, None)
+        y = jax.tree.map(lambda a, b: jnp.where(better, a, b), sol.value, y0)
+        return eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, y)
+
+    return jax.vmap(one)(boards, shapelets)
+
+
+_polish_jit = jax.jit(polish_tables)
+
+
+def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
+                params: ModelParams | None = None) -> MappingResult:
+    """Run the paper's mapping experiment on ``arena`` and score it."""
+    noise = noise_preset(noise)
+    params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
+                               leg_width=arena.leg_width) if params is None else params
+    start = time.perf_counter()
+    key = jax.random.key(seed)
+    k_sense, k_infer = jax.random.split(key)
+    poses = pose_grid(arena, *settings.grid)
+    xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise)
+    dtype = jnp.zeros(()).dtype
+    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
+    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
+    empty = Board.empty(settings.max_tables, settings.max_legs, params)
+    keys = jax.random.split(k_infer, poses.shape[0])
+    result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
+                         settings.sampler_config())
+    best = jnp.argmax(result.states.map_log_joint, -1)
+    boards = jax.tree.map(lambda x: x[jnp.arange(poses.shape[0]), best], result.states.map_board)
+    raw = np.asarray(boards.table_pose)
+    if settings.polish:
+        boards = _polish_jit(params, boards, shapelets)
+    active = np.asarray(boards.table_active)
+    out = MappingResult(
+        arena=arena, noise=noise, seed=seed, poses=poses, shapelet_xy=xy, shapelet_theta=theta, shapelet_mask=mask,
+        shapelet_obj=obj, tables=np.asarray(boards.table_pose), tables_active=active, raw_tables=raw,
+        map_log_joint=np.asarray(jnp.max(result.states.map_log_joint, -1)), overflow=int(jnp.sum(result.stats.overflow)),
+        runtime_s=0.0, settings=settings,
+    )
+    out.runtime_s = time.perf_counter() - start
+    from tactile_bb.scoring import score_mapping
+
+    out.metrics = score_mapping(out, params)
+    return out
+
+
+def settings_dict(result: MappingResult) -> dict:
+    """The settings of a run, for metrics files."""
+    return {"noise": result.noise.name, "sigma_r": result.noise.sigma_r, "sigma_theta": result.noise.sigma_theta,
+            "seed": result.seed, "unit": result.arena.unit, **dataclasses.asdict(result.settings)}

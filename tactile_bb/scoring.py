@@ -1,0 +1,114 @@
+"""Scores of a mapping run: per-pose precision / recall / F1, collated-map counts,
+pose errors and shapelets per inferred table (MODEL.md section 6)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tactile_bb.geometry import wrap_angle
+
+
+def heading_error(a, b) -> np.ndarray:
+    """Heading difference modulo a table's half-turn symmetry (rad, in [0, pi/2])."""
+    return np.abs(np.asarray(wrap_angle(np.asarray(a) - np.asarray(b), math.pi)))
+
+
+def match_tables(predicted: np.ndarray, truth: np.ndarray, max_distance: float, max_angle: float) -> np.ndarray:
+    """Index of the true table each predicted ``(x, y, theta)`` matches, or -1.
+
+    A match needs the centre within ``max_distance`` and the heading within
+    ``max_angle`` (mod pi); the nearest qualifying true table wins."""
+    predicted, truth = np.asarray(predicted, float).reshape(-1, 3), np.asarray(truth, float).reshape(-1, 3)
+    if len(truth) == 0 or len(predicted) == 0:
+        return np.full(len(predicted), -1)
+    dist = np.linalg.norm(predicted[:, None, :2] - truth[None, :, :2], axis=-1)
+    ok = (dist < max_distance) & (heading_error(predicted[:, None, 2], truth[None, :, 2]) < max_angle)
+    dist = np.where(ok, dist, np.inf)
+    best = np.argmin(dist, 1)
+    return np.where(np.isfinite(dist[np.arange(len(predicted)), best]), best, -1)
+
+
+def distance_to_walls(points: np.ndarray, walls) -> np.ndarray:
+    """Shortest distance from each point to any wall segment (dm)."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    walls = np.asarray(walls, float).reshape(-1, 4)
+    a, b = walls[None, :, :2], walls[None, :, 2:]
+    ab = b - a
+    t = np.clip(np.sum((points[:, None] - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0, 1)
+    closest = a + t[..., None] * ab
+    return np.min(np.linalg.norm(points[:, None] - closest, axis=-1), 1) if len(walls) else np.full(len(points), np.inf)
+
+
+def per_pose_scores(predicted_per_pose, touched_per_pose, truth, max_distance, max_angle):
+    """Precision over poses with predictions, recall over poses that touched a table."""
+    precisions, recalls = [], []
+    for predicted, touched in zip(predicted_per_pose, touched_per_pose):
+        matches = match_tables(predicted, truth, max_distance, max_angle)
+        if len(predicted):
+            precisions.append(np.mean(matches >= 0))
+        if len(touched):
+            recalls.append(np.mean([t in set(matches.tolist()) for t in touched]))
+    precision = float(np.mean(precisions)) if precisions else float("nan")
+    recall = float(np.mean(recalls)) if recalls else float("nan")
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return precision, recall, f1
+
+
+def score_mapping(result, params) -> dict:
+    """All metrics of a ``MappingResult`` (plain floats and lists, JSON-ready)."""
+    from tactile_bb.mapping import settings_dict  # lazy: mapping imports this module
+
+    s = result.settings
+    truth = np.asarray(result.arena.tables, float).reshape(-1, 3)
+    predicted = [result.tables[p][result.tables_active[p]] for p in range(len(result.poses))]
+    touched = []
+    for p in range(len(result.poses)):
+        obj = result.shapelet_obj[p][result.shapelet_mask[p]]
+        touched.append(sorted({int(o) // 4 for o in obj if o >= 0}))
+    precision, recall, f1 = per_pose_scores(predicted, touched, truth, s.match_distance, s.match_angle)
+
+    all_pred = np.concatenate([p for p in predicted if len(p)] or [np.zeros((0, 3))])
+    matches = match_tables(all_pred, truth, s.match_distance, s.match_angle)
+    phantoms = all_pred[matches < 0]
+    near_walls = distance_to_walls(phantoms[:, :2], result.arena.walls) < s.wall_distance if len(phantoms) else np.zeros(0, bool)
+    matched = all_pred[matches >= 0]
+    pos_err = np.linalg.norm(matched[:, :2] - truth[matches[matches >= 0], :2], axis=1) if len(matched) else np.zeros(0)
+    ang_err = heading_error(matched[:, 2], truth[matches[matches >= 0], 2]) if len(matched) else np.zeros(0)
+    raw_all = np.concatenate([result.raw_tables[p][result.tables_active[p]] for p in range(len(result.poses))] or [np.zeros((0, 3))])
+    raw_matched = raw_all[matches >= 0]
+    raw_err = np.linalg.norm(raw_matched[:, :2] - truth[matches[matches >= 0], :2], axis=1) if len(raw_matched) else np.zeros(0)
+
+    # Shapelets per inferred table: queue reports that lie on one of its four legs' sides.
+    per_table = []
+    half = float(params.leg_width) / 2
+    for p, tables in enumerate(predicted):
+        xy = result.shapelet_xy[p][result.shapelet_mask[p]]
+        for t in tables:
+            corners = _corners(t, float(params.table_width), float(params.table_breadth))
+            d = np.min(np.linalg.norm(xy[:, None] - corners[None], axis=-1), 1) if len(xy) else np.zeros(0)
+            per_table.append(int(np.sum(d < half * math.sqrt(2) + 3 * float(params.sigma_r))))
+    per_table = np.asarray(per_table)
+    return {
+        "precision": precision, "recall": recall, "f1": f1,
+        "pose_error": float(pos_err.mean()) if len(pos_err) else float("nan"),
+        "pose_error_unpolished": float(raw_err.mean()) if len(raw_err) else float("nan"),
+        "heading_error": float(ang_err.mean()) if len(ang_err) else float("nan"),
+        "map_tables": int(len(all_pred)),
+        "matches_per_table": [int(np.sum(matches == t)) for t in range(len(truth))],
+        "tables_found": int(sum(np.sum(matches == t) > 0 for t in range(len(truth)))),
+        "phantoms": int(len(phantoms)), "phantoms_near_walls": int(np.sum(near_walls)),
+        "shapelets_per_table_mean": float(per_table.mean()) if len(per_table) else float("nan"),
+        "shapelets_per_table_std": float(per_table.std()) if len(per_table) else float("nan"),
+        "poses": int(len(result.poses)), "poses_with_shapelets": int(np.sum(result.shapelet_mask.any(1))),
+        "capacity_overflow": int(result.overflow),
+        "runtime_s": float(result.runtime_s),
+        "settings": settings_dict(result),
+    }
+
+
+def _corners(pose, width, breadth):
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * [width / 2, breadth / 2]
+    return pose[:2] + local @ np.array([[c, s], [-s, c]])

@@ -1,0 +1,164 @@
+"""Arenas: walls plus tables of one shared size, in decimetres.
+
+JSON format (``load_arena`` / ``save_arena``)::
+
+    {"unit": "dm",
+     "tables": [{"x": 8.0, "y": 7.5, "theta": 0.3}, ...],
+     "table_size": [6.0, 4.0],        # width, breadth: the leg-centre rectangle
+     "leg_width": 0.5,
+     "walls": [[x1, y1, x2, y2], ...]} # segments; a rectangle by default
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tactile_bb.geometry import rect_corners, rects_overlap
+
+UNIT = "dm"
+
+
+def box_walls(width: float, height: float) -> list[list[float]]:
+    """The four walls of a ``width`` x ``height`` box with a corner at the origin."""
+    return [[0, 0, width, 0], [width, 0, width, height], [width, height, 0, height], [0, height, 0, 0]]
+
+
+@dataclass(frozen=True)
+class Arena:
+    """Tables ``[(x, y, theta)]`` (dm, rad), their shared size, leg width and walls."""
+
+    tables: tuple[tuple[float, float, float], ...]
+    table_size: tuple[float, float] = (6.0, 4.0)
+    leg_width: float = 0.5
+    walls: tuple[tuple[float, float, float, float], ...] = field(default_factory=lambda: tuple(map(tuple, box_walls(30, 30))))
+    unit: str = UNIT
+
+    def __post_init__(self):
+        if self.unit != UNIT:
+            raise ValueError(f"unit must be {UNIT!r} (decimetres), got {self.unit!r}")
+        if len(self.table_size) != 2 or min(self.table_size) <= 0:
+            raise ValueError(f"table_size must be [width, breadth] > 0, got {self.table_size!r}")
+        if self.leg_width <= 0:
+            raise ValueError(f"leg_width must be positive, got {self.leg_width!r}")
+        for i, t in enumerate(self.tables):
+            if len(t) != 3 or not all(math.isfinite(v) for v in t):
+                raise ValueError(f"tables[{i}] must be finite (x, y, theta), got {t!r}")
+        for i, w in enumerate(self.walls):
+            if len(w) != 4 or not all(math.isfinite(v) for v in w):
+                raise ValueError(f"walls[{i}] must be finite [x1, y1, x2, y2], got {w!r}")
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """``(xmin, xmax, ymin, ymax)`` of the walls."""
+        w = np.asarray(self.walls, float).reshape(-1, 2)
+        return float(w[:, 0].min()), float(w[:, 0].max()), float(w[:, 1].min()), float(w[:, 1].max())
+
+    def leg_poses(self) -> np.ndarray:
+        """``[num_tables * 4, 3]`` leg centres and headings, table-major, corner order."""
+        out = []
+        for t in self.tables:
+            corners = np.asarray(rect_corners(np.asarray(t), *self.table_size))
+            out += [(c[0], c[1], t[2]) for c in corners]
+        return np.asarray(out, float).reshape(-1, 3)
+
+    def to_json(self) -> dict:
+        return {"unit": self.unit, "tables": [{"x": x, "y": y, "theta": th} for x, y, th in self.tables],
+                "table_size": list(self.table_size), "leg_width": self.leg_width, "walls": [list(w) for w in self.walls]}
+
+
+def _field(data, name, kind):
+    if name not in data:
+        raise ValueError(f"arena JSON: missing field {name!r}")
+    value = data[name]
+    if not isinstance(value, kind):
+        raise ValueError(f"arena JSON: field {name!r} must be a {kind.__name__ if isinstance(kind, type) else kind}, got {type(value).__name__}")
+    return value
+
+
+def arena_from_json(data: dict) -> Arena:
+    """Parse and validate an arena dict; errors name the bad field."""
+    if not isinstance(data, dict):
+        raise ValueError("arena JSON: the top level must be an object")
+    tables = []
+    for i, t in enumerate(_field(data, "tables", list)):
+        if not isinstance(t, dict):
+            raise ValueError(f"arena JSON: field 'tables[{i}]' must be an object with x, y, theta")
+        try:
+            tables.append((float(t["x"]), float(t["y"]), float(t["theta"])))
+        except KeyError as e:
+            raise ValueError(f"arena JSON: field 'tables[{i}]' lacks {e.args[0]!r}") from None
+        except (TypeError, ValueError):
+            raise ValueError(f"arena JSON: field 'tables[{i}]' must hold numbers") from None
+    size = _field(data, "table_size", list)
+    if len(size) != 2:
+        raise ValueError("arena JSON: field 'table_size' must be [width, breadth]")
+    leg = _field(data, "leg_width", (int, float))
+    walls = data.get("walls", box_walls(30, 30))
+    if not isinstance(walls, list) or any(not isinstance(w, list) or len(w) != 4 for w in walls):
+        raise ValueError("arena JSON: field 'walls' must be a list of [x1, y1, x2, y2]")
+    unit = data.get("unit", UNIT)
+    try:
+        return Arena(tuple(tables), (float(size[0]), float(size[1])), float(leg), tuple(tuple(map(float, w)) for w in walls), unit)
+    except ValueError as e:
+        raise ValueError(f"arena JSON: {e}") from None
+
+
+def load_arena(path: str | Path) -> Arena:
+    """Read an arena from a JSON file."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"arena JSON: {path} is not valid JSON ({e})") from None
+    return arena_from_json(data)
+
+
+def save_arena(arena: Arena, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(arena.to_json(), indent=1) + "\n")
+
+
+def paper_arena() -> Arena:
+    """Six identical four-legged tables in a 3 m x 3 m walled arena (after Fig. 6)."""
+    tables = ((7.0, 7.5, 0.0), (15.5, 6.5, 0.4), (23.5, 8.0, -0.2),
+              (7.5, 20.0, 1.2), (15.0, 15.5, 0.9), (22.5, 22.0, 0.1))
+    return Arena(tables)
+
+
+def _table_overlap(a, b, size, leg, gap):
+    extent = np.asarray([size[0] + leg + gap, size[1] + leg + gap])
+    return bool(rects_overlap(np.asarray(a), extent, np.asarray(b), extent))
+
+
+def random_arena(seed: int, num_tables: int = 6, width: float = 30.0, height: float = 30.0,
+                 table_size=(6.0, 4.0), leg_width: float = 0.5, gap: float = 1.0, margin: float = 2.0) -> Arena:
+    """Non-overlapping random tables (``gap`` dm apart, ``margin`` from the walls)."""
+    if num_tables < 0:
+        raise ValueError(f"num_tables must be >= 0, got {num_tables}")
+    rng = np.random.default_rng(seed)
+    reach = math.hypot(*table_size) / 2 + leg_width + margin
+    tables: list[tuple[float, float, float]] = []
+    for _ in range(10000):
+        if len(tables) == num_tables:
+            break
+        t = (float(rng.uniform(reach, width - reach)), float(rng.uniform(reach, height - reach)), float(rng.uniform(-math.pi / 2, math.pi / 2)))
+        if all(not _table_overlap(t, o, table_size, leg_width, gap) for o in tables):
+            tables.append(t)
+    else:
+        raise ValueError(f"could not place {num_tables} tables in a {width} x {height} arena")
+    if len(tables) < num_tables:
+        raise ValueError(f"could not place {num_tables} tables in a {width} x {height} arena")
+    return Arena(tuple(tables), tuple(table_size), leg_width, tuple(map(tuple, box_walls(width, height))))
+
+
+def pose_grid(arena: Arena, num_x: int = 10, num_y: int = 10, headings: int = 4, margin: float = 2.0) -> np.ndarray:
+    """The paper's pose grid: ``num_x`` x ``num_y`` positions x ``headings`` compass
+    headings, ``[num_x * num_y * headings, 3]``, in visiting order (row by row)."""
+    xmin, xmax, ymin, ymax = arena.bounds
+    xs = np.linspace(xmin + margin, xmax - margin, num_x)
+    ys = np.linspace(ymin + margin, ymax - margin, num_y)
+    out = [(x, y, h * math.pi / 2) for y in ys for x in xs for h in range(headings)]
+    return np.asarray(out, float)
