@@ -129,8 +129,12 @@ _polish_jit = jax.jit(polish_tables)
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
-                params: ModelParams | None = None) -> MappingResult:
-    """Run the paper's mapping experiment on ``arena`` and score it."""
+                params: ModelParams | None = None, progress: bool = False) -> MappingResult:
+    """Run the paper's mapping experiment on ``arena`` and score it (``progress``
+    shows a bar over the stages: contacts, inference, polish, scoring)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=4, desc="map", disable=not progress, bar_format="{desc}: {n}/{total} {postfix} [{elapsed}]")
     noise = noise_preset(noise)
     params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
                                leg_width=arena.leg_width) if params is None else params
@@ -138,7 +142,10 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     key = jax.random.key(seed)
     k_sense, k_infer = jax.random.split(key)
     poses = pose_grid(arena, *settings.grid)
+    bar.set_postfix_str("contacts")
     xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise)
+    bar.update()
+    bar.set_postfix_str(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
     dtype = jnp.zeros(()).dtype
     shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
     domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
@@ -149,8 +156,12 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     best = jnp.argmax(result.states.map_log_joint, -1)
     boards = jax.tree.map(lambda x: x[jnp.arange(poses.shape[0]), best], result.states.map_board)
     raw = np.asarray(boards.table_pose)
+    bar.update()
+    bar.set_postfix_str("polish")
     if settings.polish:
         boards = _polish_jit(params, boards, shapelets)
+    bar.update()
+    bar.set_postfix_str("scoring")
     active = np.asarray(boards.table_active)
     out = MappingResult(
         arena=arena, noise=noise, seed=seed, poses=poses, shapelet_xy=xy, shapelet_theta=theta, shapelet_mask=mask,
@@ -162,6 +173,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     from tactile_bb.scoring import score_mapping
 
     out.metrics = score_mapping(out, params)
+    bar.update()
+    bar.close()
     return out
 
 

@@ -15,7 +15,7 @@ def heading_error(a, b) -> np.ndarray:
     return np.abs(np.asarray(wrap_angle(np.asarray(a) - np.asarray(b), math.pi)))
 
 
-def match_tables(predicted: np.ndarray, truth: np.ndarray, max_distance: float, max_angle: float) -> np.ndarray:
+def match_tables(predicted, truth, max_distance: float, max_angle: float) -> np.ndarray:
     """Index of the true table each predicted ``(x, y, theta)`` matches, or -1.
 
     A match needs the centre within ``max_distance`` and the heading within
@@ -30,7 +30,7 @@ def match_tables(predicted: np.ndarray, truth: np.ndarray, max_distance: float, 
     return np.where(np.isfinite(dist[np.arange(len(predicted)), best]), best, -1)
 
 
-def distance_to_walls(points: np.ndarray, walls) -> np.ndarray:
+def distance_to_walls(points, walls) -> np.ndarray:
     """Shortest distance from each point to any wall segment (dm)."""
     points = np.asarray(points, float).reshape(-1, 2)
     walls = np.asarray(walls, float).reshape(-1, 4)

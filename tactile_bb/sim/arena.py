@@ -18,14 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_bb.geometry import rect_corners, rects_overlap
+from tactile_bb.geometry import rect_corners
+from tactile_bb.models.reference import overlap as rects_overlap_numpy  # plain NumPy: fast in a Python loop
 
 UNIT = "dm"
 
 
-def box_walls(width: float, height: float) -> list[list[float]]:
+def box_walls(width: float | int, height: float | int) -> list[list[float]]:
     """The four walls of a ``width`` x ``height`` box with a corner at the origin."""
-    return [[0, 0, width, 0], [width, 0, width, height], [width, height, 0, height], [0, height, 0, 0]]
+    w, h = float(width), float(height)
+    return [[0.0, 0.0, w, 0.0], [w, 0.0, w, h], [w, h, 0.0, h], [0.0, h, 0.0, 0.0]]
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,8 @@ def load_arena(path: str | Path) -> Arena:
     """Read an arena from a JSON file."""
     try:
         data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"arena JSON: no such file {path}") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"arena JSON: {path} is not valid JSON ({e})") from None
     return arena_from_json(data)
@@ -130,10 +134,10 @@ def paper_arena() -> Arena:
 
 def _table_overlap(a, b, size, leg, gap):
     extent = np.asarray([size[0] + leg + gap, size[1] + leg + gap])
-    return bool(rects_overlap(np.asarray(a), extent, np.asarray(b), extent))
+    return rects_overlap_numpy(a, extent, b, extent)
 
 
-def random_arena(seed: int, num_tables: int = 6, width: float = 30.0, height: float = 30.0,
+def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, height: float | int = 30.0,
                  table_size=(6.0, 4.0), leg_width: float = 0.5, gap: float = 1.0, margin: float = 2.0) -> Arena:
     """Non-overlapping random tables (``gap`` dm apart, ``margin`` from the walls)."""
     if num_tables < 0:
@@ -154,7 +158,7 @@ def random_arena(seed: int, num_tables: int = 6, width: float = 30.0, height: fl
     return Arena(tuple(tables), tuple(table_size), leg_width, tuple(map(tuple, box_walls(width, height))))
 
 
-def pose_grid(arena: Arena, num_x: int = 10, num_y: int = 10, headings: int = 4, margin: float = 2.0) -> np.ndarray:
+def pose_grid(arena: Arena, num_x: int = 10, num_y: int = 10, headings: int = 4, margin: float | int = 2.0) -> np.ndarray:
     """The paper's pose grid: ``num_x`` x ``num_y`` positions x ``headings`` compass
     headings, ``[num_x * num_y * headings, 3]``, in visiting order (row by row)."""
     xmin, xmax, ymin, ymax = arena.bounds

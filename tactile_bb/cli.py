@@ -1,0 +1,121 @@
+"""``tactile-bb``: the command line. It parses arguments and calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _arena(spec: str):
+    from tactile_bb.sim.arena import load_arena, paper_arena
+
+    return paper_arena() if spec == "paper" else load_arena(spec)
+
+
+def _noise(spec: str):
+    if "," in spec:
+        try:
+            sigma_r, sigma_theta = (float(v) for v in spec.split(","))
+        except ValueError:
+            raise SystemExit(f"--noise: expected a preset name or 'sigma_r,sigma_theta', got {spec!r}") from None
+        return (sigma_r, sigma_theta)
+    return spec
+
+
+def cmd_map(args) -> int:
+    from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.plotting import montage
+    from tactile_bb.sweep import write_json_atomic
+
+    from tactile_bb.sim.contacts import noise_preset
+
+    arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
+    num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
+    print(f"mapping {num_poses} poses ({noise.name} noise, seed {args.seed}); the first run compiles ...", flush=True)
+    result = run_mapping(arena, noise, args.seed, settings, progress=True)
+    write_json_atomic(out / "map.json", {"tables": result.map_tables()})
+    write_json_atomic(out / "metrics.json", result.metrics)
+    montage(result, out / "map.png")
+    m = result.metrics
+    print(f"precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
+          f"tables found {m['tables_found']}/{len(result.arena.tables)}  phantoms {m['phantoms']} "
+          f"({m['phantoms_near_walls']} near walls)  {m['runtime_s']:.1f} s")
+    print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from tactile_bb.mapping import MappingSettings
+    from tactile_bb.plotting import plot_sweep
+    from tactile_bb.sim.contacts import noise_preset
+    from tactile_bb.sweep import run_sweep
+
+    noises = [n.strip() for n in args.noise.split(",") if n.strip()]
+    for n in noises:
+        noise_preset(n)  # fail early on an unknown preset
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    settings = MappingSettings.fast() if args.fast else MappingSettings()
+    rows = run_sweep(_arena(args.arena), noises, seeds, args.out, settings)
+    plot_sweep(rows, Path(args.out) / "sweep.png")
+    print(f"wrote {Path(args.out) / 'sweep.csv'} and sweep.png ({len(rows)} runs)")
+    return 0
+
+
+def cmd_arena(args) -> int:
+    from tactile_bb.sim.arena import paper_arena, random_arena, save_arena
+
+    if args.paper == args.random:
+        raise SystemExit("arena: give exactly one of --paper or --random")
+    arena = paper_arena() if args.paper else random_arena(args.seed, args.tables)
+    save_arena(arena, args.out)
+    print(f"wrote {args.out} ({len(arena.tables)} tables)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tactile-bb", description="Bayesian blackboard mapping from whisker touch")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("map", help="the paper's 400-pose mapping experiment")
+    p.add_argument("--arena", default="paper", help="'paper' or an arena JSON file")
+    p.add_argument("--noise", default="realistic", help="noiseless | realistic | noisy | 'sigma_r,sigma_theta'")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--acceptance", choices=("rjmcmc", "paper"), default="rjmcmc")
+    p.add_argument("--fast", action="store_true", help="fewer chains and steps")
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_map)
+
+    p = sub.add_parser("sweep", help="resumable sweep over noise levels and seeds")
+    p.add_argument("--arena", default="paper")
+    p.add_argument("--noise", default="noiseless,realistic,noisy")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--fast", action="store_true")
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_sweep)
+
+    p = sub.add_parser("arena", help="write the built-in or a random arena as JSON")
+    p.add_argument("--paper", action="store_true")
+    p.add_argument("--random", action="store_true")
+    p.add_argument("--tables", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_arena)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except ValueError as e:
+        print(f"tactile-bb: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""Figures: scenes, the collated map montage (paper Figs. 10-12), sweeps."""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from tactile_bb.geometry import rect_corners  # noqa: E402
+
+
+def _square(ax, pose, width, **kw):
+    corners = np.asarray(rect_corners(np.asarray(pose, float), width, width))
+    ax.add_patch(Polygon(corners, closed=True, **kw))
+
+
+def draw_table(ax, pose, size, leg_width, color="k", alpha=1.0, lw=1.0, legs=True):
+    """A table as its leg-centre rectangle plus four square legs."""
+    corners = np.asarray(rect_corners(np.asarray(pose, float), size[0], size[1]))
+    ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor=color, alpha=alpha, lw=lw))
+    if legs:
+        for c in corners:
+            _square(ax, (c[0], c[1], pose[2]), leg_width, fill=True, facecolor=color, alpha=alpha, lw=0)
+
+
+def draw_arena(ax, arena, color="0.2"):
+    for x1, y1, x2, y2 in arena.walls:
+        ax.plot([x1, x2], [y1, y2], color=color, lw=2)
+    for t in arena.tables:
+        draw_table(ax, t, arena.table_size, arena.leg_width, color=color, lw=2)
+    xmin, xmax, ymin, ymax = arena.bounds
+    ax.set_xlim(xmin - 2, xmax + 2)
+    ax.set_ylim(ymin - 2, ymax + 2)
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"x ({arena.unit})")
+    ax.set_ylabel(f"y ({arena.unit})")
+
+
+def draw_board(ax, board, shapelets=None, color="tab:blue", alpha=0.8):
+    """The active hypotheses of one board, and its shapelets as arrows."""
+    for k in np.flatnonzero(np.asarray(board.table_active)):
+        size = np.asarray(board.table_size[k])
+        draw_table(ax, np.asarray(board.table_pose[k]), size[:2], size[2], color=color, alpha=alpha, legs=False)
+    for j in np.flatnonzero(np.asarray(board.leg_active)):
+        orphan = int(board.leg_parent[j]) < 0
+        _square(ax, np.asarray(board.leg_pose[j]), float(board.leg_width[j]), fill=not orphan,
+                facecolor=color, edgecolor=color, alpha=alpha, lw=1, ls="--" if orphan else "-")
+    if shapelets is not None:
+        draw_shapelets(ax, shapelets)
+
+
+def draw_shapelets(ax, shapelets, color="tab:red"):
+    xy = np.asarray(shapelets.xy)[np.asarray(shapelets.mask)]
+    th = np.asarray(shapelets.theta)[np.asarray(shapelets.mask)]
+    ax.quiver(xy[:, 0], xy[:, 1], np.cos(th), np.sin(th), color=color, scale=25, width=0.006)
+    ax.plot(xy[:, 0], xy[:, 1], ".", color=color)
+
+
+def montage(result, path=None, title=None):
+    """Every per-pose MAP table over the ground truth (Figs. 10-12)."""
+    fig, ax = plt.subplots(figsize=(7, 7))
+    draw_arena(ax, result.arena)
+    size, leg = result.arena.table_size, result.arena.leg_width
+    for p, k in zip(*np.nonzero(result.tables_active)):
+        draw_table(ax, result.tables[p, k], size, leg, color="tab:blue", alpha=0.15, lw=0.8, legs=False)
+    ax.plot(result.poses[:, 0], result.poses[:, 1], "+", color="0.6", ms=4)
+    m = result.metrics
+    ax.set_title(title or f"{result.noise.name} noise: {m.get('map_tables', 0)} MAP tables, "
+                 f"F1 {m.get('f1', float('nan')):.2f}, {m.get('phantoms', 0)} phantoms")
+    if path is not None:
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+        plt.close(fig)
+    return fig
+
+
+def plot_sweep(rows, path=None, metrics=("precision", "recall", "f1")):
+    """Mean and spread of metrics against noise level from sweep rows (dicts)."""
+    noises = list(dict.fromkeys(r["noise"] for r in rows))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
+    for ax, name in zip(axes[0], metrics):
+        values = [[float(r[name]) for r in rows if r["noise"] == n] for n in noises]
+        means = [np.nanmean(v) for v in values]
+        stds = [np.nanstd(v) for v in values]
+        ax.errorbar(range(len(noises)), means, yerr=stds, marker="o", capsize=4)
+        ax.set_xticks(range(len(noises)), noises)
+        ax.set_title(name)
+        ax.set_ylim(0, 1.05 if name in ("precision", "recall", "f1") else None)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return fig

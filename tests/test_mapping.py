@@ -1,0 +1,164 @@
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tactile_bb import cli
+from tactile_bb.mapping import MappingResult, MappingSettings
+from tactile_bb.scoring import distance_to_walls, match_tables, per_pose_scores
+from tactile_bb.sim import Robot, arena_from_json, load_arena, noise_preset, paper_arena, pose_grid, random_arena, whisker_contacts
+from tactile_bb.sim.contacts import queue_indices
+from tactile_bb.sweep import run_sweep
+
+# One whisker straight ahead, no sweep: hand-computable contacts.
+STRAIGHT = Robot(whisker_angles=(0.0,), sweep=0.0, sweep_samples=1)
+NO_WALLS = jnp.array([[100.0, 100.0, 101.0, 100.0]])
+
+
+def _contact(robot, pose, legs, walls=NO_WALLS):
+    c = whisker_contacts(robot, jnp.asarray([pose], float), jnp.asarray(legs, float).reshape(-1, 3), 0.5, walls)
+    return jax.tree.map(lambda x: np.asarray(x)[0, 0], c)
+
+
+def test_whisker_straight_at_a_leg_side():
+    # Base at x = 1.65; leg face at x = 2.5 - 0.25 = 2.25: radial 0.6, normal facing -x.
+    c = _contact(STRAIGHT, (0, 0, 0), [(2.5, 0.0, 0.0)])
+    assert c.touched and c.obj == 0
+    assert c.radial == pytest.approx(0.6)
+    assert abs(math.remainder(c.normal - math.pi, 2 * math.pi)) < 1e-9
+    assert not c.tip  # 0.6 dm from the base of a 1.4 dm whisker is a shaft contact
+    np.testing.assert_allclose(c.point, [2.25, 0.0], atol=1e-9)
+
+
+def test_whisker_at_a_corner_and_missing():
+    # A diamond leg (45 deg) whose corner points at the whisker: first touch at the corner.
+    half_diag = 0.25 * math.sqrt(2)
+    c = _contact(STRAIGHT, (0, 0, 0), [(2.8, 0.0, math.pi / 4)])
+    assert c.touched
+    assert c.radial == pytest.approx(2.8 - half_diag - 1.65, abs=1e-9)
+    assert c.tip == (c.radial >= 1.1)
+    # Shifted sideways by more than half the diagonal: no contact.
+    miss = _contact(STRAIGHT, (0, 0, 0), [(2.8, half_diag + 0.01, math.pi / 4)])
+    assert not miss.touched
+    # Out of reach ahead: no contact either.
+    assert not _contact(STRAIGHT, (0, 0, 0), [(3.5, 0.0, 0.0)]).touched
+
+
+def test_whisker_touches_a_wall_at_its_tip():
+    wall = jnp.array([[3.0, -5.0, 3.0, 5.0]])
+    c = _contact(STRAIGHT, (0, 0, 0), np.zeros((0, 3)) + [[50.0, 50.0, 0.0]], wall)
+    assert c.touched and c.obj == -1
+    assert c.radial == pytest.approx(1.35)
+    assert c.tip
+    assert abs(math.remainder(c.normal - math.pi, 2 * math.pi)) < 1e-9
+
+
+def test_body_whisk_finds_a_leg_beside_the_whisker():
+    # Leg at 30 deg to the side of the only whisker: found only by sweeping.
+    robot = Robot(whisker_angles=(0.0,), sweep=math.pi / 4, sweep_samples=91)
+    leg = (2.6 * math.cos(0.5), 2.6 * math.sin(0.5), 0.0)
+    assert not _contact(STRAIGHT, (0, 0, 0), [leg]).touched
+    assert _contact(robot, (0, 0, 0), [leg]).touched
+
+
+def test_queue_keeps_the_seven_most_recent_reports():
+    touched = np.zeros((4, 6), bool)
+    touched[0, :5] = True
+    touched[2, :4] = True
+    idx, mask = queue_indices(touched, 7)
+    assert mask[0].sum() == 5 and mask[1].sum() == 5 and mask[3].sum() == 7
+    np.testing.assert_array_equal(idx[3], [2, 3, 4, 12, 13, 14, 15])
+
+
+def test_pose_grid_is_the_papers_400_poses():
+    poses = pose_grid(paper_arena())
+    assert poses.shape == (400, 3)
+    assert len(np.unique(poses[:, 2])) == 4
+
+
+def test_match_tables_and_scores_on_hand_made_predictions():
+    truth = np.array([[5.0, 5.0, 0.0], [15.0, 5.0, 1.0]])
+    predicted = np.array([[5.3, 5.0, math.pi + 0.1], [15.0, 5.0, 0.2], [25.0, 25.0, 0.0]])
+    np.testing.assert_array_equal(match_tables(predicted, truth, 1.0, 0.25), [0, -1, -1])
+    precision, recall, f1 = per_pose_scores([predicted, predicted[:1]], [[0, 1], []], truth, 1.0, 0.25)
+    assert precision == pytest.approx((1 / 3 + 1) / 2)
+    assert recall == pytest.approx(0.5)
+    assert f1 == pytest.approx(2 * precision * recall / (precision + recall))
+    walls = [[0, 0, 30, 0]]
+    np.testing.assert_allclose(distance_to_walls([[5, 2], [40, 3]], walls), [2, math.hypot(10, 3)])
+
+
+def test_bad_arena_json_and_noise_names_raise(tmp_path):
+    good = paper_arena().to_json()
+    assert arena_from_json(good) == paper_arena()
+    for broken, field in [({k: v for k, v in good.items() if k != "tables"}, "tables"),
+                          ({**good, "table_size": [6.0]}, "table_size"),
+                          ({**good, "tables": [{"x": 1, "y": 2}]}, "theta"),
+                          ({**good, "leg_width": "wide"}, "leg_width"),
+                          ({**good, "unit": "m"}, "unit")]:
+        with pytest.raises(ValueError, match=field):
+            arena_from_json(broken)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_arena(bad)
+    with pytest.raises(ValueError, match="unknown preset 'loud'"):
+        noise_preset("loud")
+    assert noise_preset("realistic").sigma_r == 0.1
+
+
+def test_random_arenas_do_not_overlap():
+    arena = random_arena(3, 6)
+    assert len(arena.tables) == 6
+    assert arena == random_arena(3, 6)
+    with pytest.raises(ValueError, match="could not place"):
+        random_arena(0, 60)
+
+
+def _fake_run(arena, noise, seed, settings, calls=[]):
+    calls.append((noise, seed))
+    result = MappingResult.__new__(MappingResult)
+    result.metrics = {"precision": 0.5, "recall": 0.5, "f1": 0.5, "pose_error": 0.1, "phantoms": seed,
+                      "phantoms_near_walls": 0, "tables_found": 6, "map_tables": 7, "runtime_s": 0.0}
+    return result
+
+
+def test_sweep_resumes_after_a_kill_without_recomputing(tmp_path):
+    calls = []
+
+    def counting(arena, noise, seed, settings):
+        calls.append((noise, seed))
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # killed mid-sweep
+        return _fake_run(arena, noise, seed, settings)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(paper_arena(), ["noiseless", "realistic"], [0, 1], tmp_path, progress=False, run=counting)
+    done = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert done == ["noiseless_seed0.json", "noiseless_seed1.json"]
+    before = (tmp_path / "runs" / "noiseless_seed0.json").read_text()
+    calls.clear()
+    rows = run_sweep(paper_arena(), ["noiseless", "realistic"], [0, 1], tmp_path, progress=False, run=counting)
+    assert calls == [("realistic", 0), ("realistic", 1)]
+    assert (tmp_path / "runs" / "noiseless_seed0.json").read_text() == before
+    assert len(rows) == 4 and (tmp_path / "sweep.csv").read_text().count("\n") == 5
+
+
+def test_cli_map_end_to_end_small(tmp_path):
+    """The main job on a 2 x 2 x 4 grid of a two-table arena: files and their fields."""
+    arena = random_arena(1, 2, width=20, height=20)
+    (tmp_path / "arena.json").write_text(json.dumps(arena.to_json()))
+    from tactile_bb.mapping import run_mapping
+    result = run_mapping(arena, "realistic", 0, MappingSettings.fast(grid=(3, 3, 4)))
+    m = result.metrics
+    for key in ("precision", "recall", "f1", "pose_error", "phantoms", "phantoms_near_walls", "runtime_s", "settings"):
+        assert key in m
+    assert m["poses"] == 36
+    assert all(set(t) == {"x", "y", "theta", "pose"} for t in result.map_tables())
+    assert cli.main(["arena", "--random", "--tables", "2", "--seed", "1", "--out", str(tmp_path / "a2.json")]) == 0
+    assert load_arena(tmp_path / "a2.json") == random_arena(1, 2)
+    assert cli.main(["map", "--arena", str(tmp_path / "missing.json"), "--out", str(tmp_path)]) == 2
+    assert cli.main(["map", "--noise", "loud", "--out", str(tmp_path)]) == 2
