@@ -76,7 +76,6 @@ def batch_scenes(n, seed=0):
 
 def bench_logdensity(batches, quick):
     params = tbb.ModelParams.paper()
-    rows = []
     # Chunked so that the pairwise-overlap intermediates of big batches fit in memory.
     full = jax.jit(lambda boards, shapelets: jax.lax.map(lambda bs: log_joint(params, *bs), (boards, shapelets),
                                                           batch_size=min(boards.table_pose.shape[0], 256)))
@@ -137,7 +136,8 @@ def bench_map(quick):
 
 BENCHES = {
     "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
-    "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
+    "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192]
+                                           + ([65536] if jax.devices()[0].platform != "cpu" else []), quick),
     "map": bench_map,
 }
 

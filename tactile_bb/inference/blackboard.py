@@ -324,9 +324,10 @@ def table_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
     n_tables = jnp.sum(board.table_active)
     # Birth side.
     free, full = _first_free(board.table_active)
-    pose = Q.sample_table(k_pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates)
+    log_p = Q.component_log_probs(board, orphans, size, config.scales)  # shared by sampling and density
+    pose = Q.sample_table(k_pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates, log_p)
     b_parent, b_corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
-    log_q_fwd = Q.log_q_table(pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates)
+    log_q_fwd = Q.log_q_table(pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates, log_p)
     birth_ratio = -jnp.log(n_tables + 1.0) - log_q_fwd
     birth_valid = ~full
     # Death side: orphan the children, then check that A would take exactly them back.

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import arviz as az
 import numpy as np
 
 
 def ess(draws) -> float:
     """Bulk effective sample size of scalar ``draws`` shaped ``[chains, steps]``."""
+    import arviz as az  # heavy (xarray, pandas): only when diagnostics are asked for
+
     draws = np.asarray(draws, dtype=float)
     if draws.ndim != 2:
         raise ValueError(f"draws must have shape [chains, steps], got {draws.shape}")
@@ -16,6 +17,8 @@ def ess(draws) -> float:
 
 def rhat(draws) -> float:
     """Rank-normalised split R-hat of scalar ``draws`` shaped ``[chains, steps]``."""
+    import arviz as az
+
     draws = np.asarray(draws, dtype=float)
     if draws.ndim != 2 or draws.shape[0] < 2:
         raise ValueError(f"draws must have shape [chains >= 2, steps], got {draws.shape}")

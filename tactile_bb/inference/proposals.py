@@ -35,6 +35,7 @@ class ProposalScales(eqx.Module):
     uniform_weight: float = eqx.field(static=True, default=0.1)  # births uniform over the domain
     corner_boost: float = eqx.field(static=True, default=2.0)  # log-weight per corner a table would fill
     corner_radius: float = eqx.field(static=True, default=0.6)
+    neighbours: int = eqx.field(static=True, default=6)  # orphans checked per leg for the weights
 
 
 def in_domain(pose, domain: Float[Array, "4"]) -> Bool[Array, ""]:
@@ -155,13 +156,35 @@ def _nearest(poses, candidates):
 
 def table_component_log_weights(board: Board, orphan, table_size, scales: ProposalScales) -> Float[Array, "M 4 4"]:
     """Data-driven ("Hough-like") weights of the table proposal's components
-    (orphan leg j at corner c, quarter turn q): ``corner_boost`` per corner of the
-    resulting table that another orphan already fills; -inf for legs with parents."""
-    means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
-    corners = jax.vmap(jax.vmap(jax.vmap(lambda m: rect_corners(m, table_size[0], table_size[1]))))(means)  # [M,4,4,4,2]
-    dist = jnp.linalg.norm(corners[..., None, :] - board.leg_pose[:, :2], axis=-1)  # [M,4,4,4corners,M]
-    filled = jnp.any((dist < scales.corner_radius) & orphan, -1)  # [M,4,4,4]
+    (orphan leg j at corner c, quarter turn q): ``corner_boost`` per other corner of
+    the resulting table that an orphan already fills; -inf for legs with parents.
+
+    Works in each leg's frame, where the other corners sit at fixed offsets
+    R(q pi/2)(o_c' - o_c), against each leg's ``neighbours`` nearest orphans (a
+    function of the set of legs, so the proposal stays label-free)."""
+    offsets = _CORNER_SIGNS * table_size[:2] / 2  # [4, 2]
+    quarter = rotation(jnp.arange(4) * (jnp.pi / 2))  # [4q, 2, 2]
+    rel = offsets[None, :, :] - offsets[:, None, :]  # [c, c', 2]
+    targets = jnp.einsum("qij,ckj->cqki", quarter, rel)  # [c, q, c', 2]
+    M = board.max_legs
+    k = min(scales.neighbours, M)
+    d = board.leg_pose[None, :, :2] - board.leg_pose[:, None, :2]  # [j, i, 2]
+    usable = orphan[None, :] & ~jnp.eye(M, dtype=bool)
+    _, nearest = jax.lax.top_k(jnp.where(usable, -jnp.sum(d**2, -1), -jnp.inf), k)  # [j, k]
+    d = jnp.take_along_axis(d, nearest[..., None], 1)  # [j, k, 2]
+    ok = jnp.take_along_axis(usable, nearest, 1)  # [j, k]
+    c, s = jnp.cos(board.leg_pose[:, 2]), jnp.sin(board.leg_pose[:, 2])
+    local = jnp.stack([c[:, None] * d[..., 0] + s[:, None] * d[..., 1],
+                       -s[:, None] * d[..., 0] + c[:, None] * d[..., 1]], -1)  # [j, k, 2] in j's frame
+    gap = jnp.sum((local[:, None, None, None] - targets[None, :, :, :, None]) ** 2, -1)  # [j, c, q, c', k]
+    not_self = jnp.arange(4)[None, :] != jnp.arange(4)[:, None]  # [c, c']
+    filled = jnp.any((gap < scales.corner_radius**2) & ok[:, None, None, None, :], -1) & not_self[None, :, None, :]
     return jnp.where(orphan[:, None, None], scales.corner_boost * jnp.sum(filled, -1), -jnp.inf)
+
+
+def component_log_probs(board, orphan, table_size, scales):
+    """Normalised log-weights of the table proposal's components ``[M, 4, 4]``."""
+    return _component_log_probs(board, orphan, table_size, scales)
 
 
 def _component_log_probs(board, orphan, table_size, scales):
@@ -170,12 +193,12 @@ def _component_log_probs(board, orphan, table_size, scales):
 
 
 def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
-                 table_candidates=None):
+                 table_candidates=None, log_p=None):
     """Pose of a table proposed by an orphan leg at one of its corners, Q(pa(L) | L),
     components weighted by the other corners they would fill, mixed with a uniform
     pose (over the domain, or over the candidates)."""
     k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
-    log_p = _component_log_probs(board, orphan, table_size, scales).reshape(-1)
+    log_p = (_component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p).reshape(-1)
     flat = jax.random.categorical(k_pick, jnp.where(jnp.any(orphan), log_p, 0.0))
     j, cq = flat // 16, jnp.stack([(flat // 4) % 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
@@ -192,11 +215,11 @@ def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scale
 
 
 def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
-                table_candidates=None):
+                table_candidates=None, log_p=None):
     """Log density of ``sample_table`` at ``pose``: the weighted mixture over (leg,
     corner, quarter) and the uniform component."""
     weight = jnp.where(jnp.any(orphan), scales.uniform_weight, 1.0)
-    log_p = _component_log_probs(board, orphan, table_size, scales)  # [M, 4, 4]
+    log_p = _component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p  # [M, 4, 4]
     means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
     if table_candidates is not None:
         is_candidate = _matches(pose, table_candidates).any()
