@@ -106,10 +106,11 @@ def sampler_problem():
 def bench_sampler(chains, quick):
     problem, board = sampler_problem()
     config = SamplerConfig()
-    steps = 200 if quick else 500
     for n in chains:
+        # Enough steps that every move type is drawn many times; fewer for big batches.
+        steps = 200 if (quick or n >= 1024) else 500
         run = jax.jit(lambda k: _anneal(k, problem, board, jnp.ones(steps), n, config, False).states.log_joint)
-        t = timed(run, jax.random.key(0), repeats=2 if quick else 3, min_time=0.0)
+        t = timed(run, jax.random.key(0), repeats=1 if n >= 1024 else 3, min_time=0.0)
         yield ("sampler_proposals", n, n * steps / t, "proposals/s")
     rng = np.random.default_rng(0)
     ref_steps = 100 if quick else 300
@@ -201,8 +202,8 @@ def main(argv=None):
             row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
             rows.append(row)
             print(f"{bench:32s} {batch:>6d} {value:14.4g} {unit}", flush=True)
-    if not args.no_write:
-        write_results(rows, device)
+            if not args.no_write:  # after every row, so an interrupted run keeps what it measured
+                write_results([row], device)
 
 
 if __name__ == "__main__":

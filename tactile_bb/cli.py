@@ -60,7 +60,13 @@ def cmd_sweep(args) -> int:
         noise_preset(n)  # fail early on an unknown preset
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     settings = MappingSettings.fast() if args.fast else MappingSettings()
-    rows = run_sweep(_arena(args.arena), noises, seeds, args.out, settings)
+    if args.arena == "random":
+        from tactile_bb.sim.arena import random_arena
+
+        arena = lambda seed: random_arena(seed, args.tables)  # noqa: E731 - one random arena per seed
+    else:
+        arena = _arena(args.arena)
+    rows = run_sweep(arena, noises, seeds, args.out, settings)
     plot_sweep(rows, Path(args.out) / "sweep.png")
     print(f"wrote {Path(args.out) / 'sweep.csv'} and sweep.png ({len(rows)} runs)")
     return 0
@@ -91,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_map)
 
     p = sub.add_parser("sweep", help="resumable sweep over noise levels and seeds")
-    p.add_argument("--arena", default="paper")
+    p.add_argument("--arena", default="paper", help="'paper', an arena JSON file, or 'random' (one per seed)")
+    p.add_argument("--tables", type=int, default=6, help="tables per random arena")
     p.add_argument("--noise", default="noiseless,realistic,noisy")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--fast", action="store_true")

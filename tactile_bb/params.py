@@ -28,13 +28,15 @@ class ModelParams(eqx.Module):
 
     Origins (paper section 3.3 unless stated):
       c_T = 0.4, c_L = 0.1, c_S = 0.05   null priors, eqs. 7, 13, 14 (paper values).
-      alpha, alpha_S                      normalisers of eqs. 9 and 11 (not printed). Reading:
-                                          the Gaussian normalisers of the deviations they
-                                          weigh, alpha = 1 / ((2 pi)^1.5 sigma_p^2 sigma_theta)
-                                          (leg position and heading) and alpha_S =
-                                          1 / (2 pi sigma_r sigma_theta) (perimeter distance
-                                          and normal), so that one or two shapelets can
-                                          support a leg, as the paper's maps need.
+      alpha, alpha_S                      normalisers of eqs. 9 and 11 (not printed). Readings:
+                                          alpha_S = 1 / (2 pi sigma_r sigma_theta), the
+                                          Gaussian normaliser of the perimeter distance and
+                                          normal, so that one or two shapelets can support a
+                                          leg, as the paper's maps need; alpha = 1.5, set by
+                                          hand as the paper set its free constants: a table
+                                          then needs two seen legs (a Gaussian normaliser,
+                                          ~16, makes every seen leg grow a table with three
+                                          hallucinated legs; 1 rarely believes two).
       sigma_r = 0.2, sigma_theta = pi/32  likelihood noise (paper values).
       sigma_p = 0.2                       leg-at-corner spread of eq. 10 (not printed;
                                           reading: the same as sigma_r).
@@ -51,7 +53,7 @@ class ModelParams(eqx.Module):
     c_T: Float[ArrayLike, ""] = 0.4
     c_L: Float[ArrayLike, ""] = 0.1
     c_S: Float[ArrayLike, ""] = 0.05
-    alpha: Float[ArrayLike, ""] = 1 / ((2 * math.pi) ** 1.5 * 0.2**2 * (math.pi / 32))
+    alpha: Float[ArrayLike, ""] = 1.5
     alpha_S: Float[ArrayLike, ""] = 1 / (2 * math.pi * 0.2 * (math.pi / 32))
     sigma_p: Float[ArrayLike, ""] = 0.2
     sigma_theta: Float[ArrayLike, ""] = math.pi / 32
@@ -82,12 +84,10 @@ class ModelParams(eqx.Module):
 
     @classmethod
     def paper(cls, **overrides) -> "ModelParams":
-        """The paper's values (see the class docstring for each origin); the normalisers
-        follow any overridden sigmas unless given themselves."""
-        sigma_p = overrides.get("sigma_p", 0.2)
+        """The paper's values (see the class docstring for each origin); the shapelet normaliser
+        follows any overridden sigmas unless given itself."""
         sigma_r = overrides.get("sigma_r", 0.2)
         sigma_theta = overrides.get("sigma_theta", math.pi / 32)
-        overrides.setdefault("alpha", 1 / ((2 * math.pi) ** 1.5 * sigma_p**2 * sigma_theta))
         overrides.setdefault("alpha_S", 1 / (2 * math.pi * sigma_r * sigma_theta))
         return cls(**overrides)
 

@@ -16,7 +16,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from tactile_bb.mapping import MappingSettings, run_mapping
-from tactile_bb.sim.arena import Arena
 
 COLUMNS = ("noise", "seed", "precision", "recall", "f1", "pose_error", "phantoms", "phantoms_near_walls",
            "tables_found", "map_tables", "runtime_s")
@@ -33,14 +32,16 @@ def write_json_atomic(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
-def run_sweep(arena: Arena, noises, seeds, out: str | Path, settings: MappingSettings = MappingSettings(),
+def run_sweep(arena, noises, seeds, out: str | Path, settings: MappingSettings = MappingSettings(),
               progress: bool = True, run=run_mapping) -> list[dict]:
-    """Run every (noise, seed) not yet on disk under ``out``; return all rows."""
+    """Run every (noise, seed) not yet on disk under ``out``; return all rows.
+
+    ``arena`` is an ``Arena`` or a function ``seed -> Arena`` (a random arena per seed)."""
     out = Path(out)
     runs = out / "runs"
     todo = [(n, s) for n in noises for s in seeds if not (runs / f"{n}_seed{s}.json").exists()]
     for noise, seed in tqdm(todo, desc="sweep", disable=not progress):
-        result = run(arena, noise, seed, settings)
+        result = run(arena(seed) if callable(arena) else arena, noise, seed, settings)
         metrics = dict(result.metrics)
         row = {k: metrics.get(k) for k in COLUMNS if k not in ("noise", "seed")}
         row.update(noise=noise, seed=seed)
