@@ -144,16 +144,19 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
         raise ValueError(f"num_tables must be >= 0, got {num_tables}")
     rng = np.random.default_rng(seed)
     reach = math.hypot(*table_size) / 2 + leg_width + margin
-    tables: list[tuple[float, float, float]] = []
-    for _ in range(10000):
+    # Sequential rejection can paint itself into a corner: start afresh a few times.
+    for _attempt in range(50):
+        tables: list[tuple[float, float, float]] = []
+        for _ in range(2000):
+            if len(tables) == num_tables:
+                break
+            t = (float(rng.uniform(reach, width - reach)), float(rng.uniform(reach, height - reach)),
+                 float(rng.uniform(-math.pi / 2, math.pi / 2)))
+            if all(not _table_overlap(t, o, table_size, leg_width, gap) for o in tables):
+                tables.append(t)
         if len(tables) == num_tables:
             break
-        t = (float(rng.uniform(reach, width - reach)), float(rng.uniform(reach, height - reach)), float(rng.uniform(-math.pi / 2, math.pi / 2)))
-        if all(not _table_overlap(t, o, table_size, leg_width, gap) for o in tables):
-            tables.append(t)
     else:
-        raise ValueError(f"could not place {num_tables} tables in a {width} x {height} arena")
-    if len(tables) < num_tables:
         raise ValueError(f"could not place {num_tables} tables in a {width} x {height} arena")
     return Arena(tuple(tables), tuple(table_size), leg_width, tuple(map(tuple, box_walls(width, height))))
 
