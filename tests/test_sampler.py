@@ -185,9 +185,11 @@ def test_table_pose_marginal_matches_emcee():
     for d in range(3):
         a, b = ours[:, :, d], theirs[:, :, d]
         mcse_a = a.std() / math.sqrt(ess(a.T))
-        # emcee's walkers are not independent chains: use its autocorrelation time.
-        tau = float(emcee.autocorr.integrated_time(b.mean(1), quiet=True)[0])
-        mcse_b = b.std() / math.sqrt(b.shape[0] / tau * 1.0) / math.sqrt(1.0)
+        # emcee's walkers are not independent chains: the MCSE of the overall mean is that
+        # of the walker-mean series, with emcee's own integrated autocorrelation time.
+        series = b.mean(1)
+        tau = float(emcee.autocorr.integrated_time(series, quiet=True)[0])
+        mcse_b = series.std() / math.sqrt(series.size / tau)
         assert abs(a.mean() - b.mean()) < 4 * math.hypot(mcse_a, mcse_b), (d, a.mean(), b.mean(), mcse_a, mcse_b)
 
 
