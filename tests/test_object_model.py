@@ -66,9 +66,12 @@ def test_permuting_slots_changes_nothing():
             (board.table_pose[perm_t], board.table_size[perm_t], board.table_texture[perm_t],
              board.table_active[perm_t], jnp.asarray(new_parent, jnp.int32)),
         )
-        permuted = jax.tree.map(lambda x: x[perm_l] if x.shape[:1] == (board.max_legs,) and x is not None else x, permuted)
-        permuted = eqx.tree_at(lambda b: (b.table_pose, b.table_size, b.table_texture, b.table_active),
-                               permuted, (permuted.table_pose, permuted.table_size, permuted.table_texture, permuted.table_active))
+        permuted = eqx.tree_at(
+            lambda b: (b.leg_pose, b.leg_width, b.leg_texture, b.leg_parent, b.leg_corner, b.leg_active),
+            permuted,
+            tuple(x[perm_l] for x in (permuted.leg_pose, permuted.leg_width, permuted.leg_texture,
+                                      permuted.leg_parent, permuted.leg_corner, permuted.leg_active)),
+        )
         sperm = rng.permutation(shapelets.capacity)
         pshapelets = jax.tree.map(lambda x: x[sperm], shapelets)
         assert float(lj(P, permuted, pshapelets)) == pytest.approx(float(lj(P, board, shapelets)), rel=1e-12, abs=1e-12)

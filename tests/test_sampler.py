@@ -89,15 +89,14 @@ def test_cached_log_joint_does_not_drift():
     board, shapelets = random_scene(rng, max_tables=4, max_legs=16, num_tables=1, num_shapelets=7)
     problem = Problem.around(P, shapelets)
     config = SamplerConfig(refresh_every=10**6, support="full")  # never refreshed inside the run
-    result = jax.jit(lambda k: tbb.inference.sampler._anneal(k, problem, tbb.Board.empty(4, 16), jnp.ones(3000), 4, config, False).states)(jax.random.key(1))
-    # _anneal refreshes at the end; compare that with the incremental value it replaced.
+    # 3000 incrementally updated steps, compared with a full recomputation.
     raw = jax.jit(lambda k: jax.lax.scan(
         lambda s, kk: (tbb.inference.blackboard_step(kk, s, problem, jnp.ones(4), config)[0], None),
         tbb.inference.init_states(problem, tbb.Board.empty(4, 16), (4,), config), jax.random.split(k, 3000))[0])(jax.random.key(1))
     full = jax.vmap(lambda b: tbb.log_joint(P, b, shapelets))(raw.board)
     np.testing.assert_allclose(raw.log_joint, full, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(raw.cause_sums, jax.vmap(lambda b: tbb.shapelet_cause_sums(P, b, shapelets))(raw.board), rtol=1e-9)
-    assert np.all(np.isfinite(np.asarray(result.log_joint)))
+    assert np.all(np.asarray(raw.board.num_legs) > 0)  # the run did change the boards
 
 
 def test_each_tempering_rung_targets_its_tempered_density():

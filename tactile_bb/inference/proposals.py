@@ -184,10 +184,6 @@ def table_component_log_weights(board: Board, orphan, table_size, scales: Propos
 
 def component_log_probs(board, orphan, table_size, scales):
     """Normalised log-weights of the table proposal's components ``[M, 4, 4]``."""
-    return _component_log_probs(board, orphan, table_size, scales)
-
-
-def _component_log_probs(board, orphan, table_size, scales):
     log_w = table_component_log_weights(board, orphan, table_size, scales)
     return log_w - jax.nn.logsumexp(log_w)
 
@@ -198,7 +194,7 @@ def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scale
     components weighted by the other corners they would fill, mixed with a uniform
     pose (over the domain, or over the candidates)."""
     k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
-    log_p = (_component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p).reshape(-1)
+    log_p = (component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p).reshape(-1)
     flat = jax.random.categorical(k_pick, jnp.where(jnp.any(orphan), log_p, 0.0))
     j, cq = flat // 16, jnp.stack([(flat // 4) % 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
@@ -219,7 +215,7 @@ def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scale
     """Log density of ``sample_table`` at ``pose``: the weighted mixture over (leg,
     corner, quarter) and the uniform component."""
     weight = jnp.where(jnp.any(orphan), scales.uniform_weight, 1.0)
-    log_p = _component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p  # [M, 4, 4]
+    log_p = component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p  # [M, 4, 4]
     means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
     if table_candidates is not None:
         is_candidate = _matches(pose, table_candidates).any()
