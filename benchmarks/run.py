@@ -24,6 +24,9 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 import tactile_bb as tbb  # noqa: E402
+from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
+
+use_cpu_cores()  # as the CLI does: batches spread over every core of a CPU
 from tactile_bb.inference import Problem, SamplerConfig, init_states  # noqa: E402
 from tactile_bb.inference.reference import reference_sampler  # noqa: E402
 from tactile_bb.inference.sampler import _anneal  # noqa: E402
@@ -90,6 +93,7 @@ def bench_logdensity(batches, quick):
         j = jnp.arange(n) % 48
         new = jax.vmap(lambda b, jj: leg_row(b, jj))(boards, j)
         new = tbb.LegRow(new.pose + 0.05, new.width, new.texture, new.parent, new.corner, new.active)
+        boards, shapelets, sums, j, new = shard_batch((boards, shapelets, sums, j, new))
         t_full = timed(full, boards, shapelets, repeats=2 if quick else 5)
         t_local = timed(local, boards, shapelets, sums, j, new, repeats=2 if quick else 5)
         yield ("logdensity_full", n, n / t_full, "evaluations/s")

@@ -116,7 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from tactile_bb.parallel import use_cpu_cores
+
     args = build_parser().parse_args(argv)
+    use_cpu_cores(warn=False)  # batches spread over every CPU core (no effect on a GPU or once JAX started)
     try:
         return args.fn(args)
     except ValueError as e:

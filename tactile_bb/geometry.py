@@ -10,15 +10,18 @@ corner ``i`` of a rectangle lies at ``(±w/2, ±b/2)`` in the order
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-_CORNER_SIGNS = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # numpy: importing must not start JAX
 
 
 def wrap_angle(angle: ArrayLike, period: float = 2 * jnp.pi) -> Float[Array, "..."]:
     """Wrap ``angle`` into ``[-period/2, period/2)`` (a square repeats every pi/2)."""
     angle = jnp.asarray(angle)
-    return jnp.mod(angle + period / 2, period) - period / 2
+    # floor, not mod: XLA's floating remainder is several times dearer.
+    shifted = angle + period / 2
+    return shifted - period * jnp.floor(shifted / period) - period / 2
 
 
 def rotation(theta: ArrayLike) -> Float[Array, "... 2 2"]:
@@ -49,7 +52,7 @@ def rect_corners(
     """World coordinates of the four corners of a ``width`` x ``breadth`` rectangle."""
     pose = jnp.asarray(pose)
     half = jnp.stack([jnp.asarray(width), jnp.asarray(breadth)]) / 2
-    local = _CORNER_SIGNS * half
+    local = CORNER_SIGNS * half
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     x = pose[0] + c * local[:, 0] - s * local[:, 1]
     y = pose[1] + s * local[:, 0] + c * local[:, 1]
@@ -82,18 +85,34 @@ def rects_overlap(
     pose_b: Float[ArrayLike, "3"],
     size_b: Float[ArrayLike, "2"],
 ) -> Bool[Array, ""]:
-    """Whether two oriented rectangles overlap with positive area (separating axes).
+    """Whether two oriented rectangles overlap with positive area (separating axes)."""
+    pose_a, pose_b = jnp.asarray(pose_a), jnp.asarray(pose_b)
+    return rects_overlap_trig(pose_a, size_a, jnp.cos(pose_a[2]), jnp.sin(pose_a[2]),
+                              pose_b, size_b, jnp.cos(pose_b[2]), jnp.sin(pose_b[2]))
 
-    Written on the relative heading phi = theta_b - theta_a: each rectangle's
-    projection radius on the other's axes needs only |cos phi| and |sin phi|."""
+
+def rects_overlap_trig(
+    pose_a: Float[ArrayLike, "3"],
+    size_a: Float[ArrayLike, "2"],
+    cos_a: Float[ArrayLike, ""],
+    sin_a: Float[ArrayLike, ""],
+    pose_b: Float[ArrayLike, "3"],
+    size_b: Float[ArrayLike, "2"],
+    cos_b: Float[ArrayLike, ""],
+    sin_b: Float[ArrayLike, ""],
+) -> Bool[Array, ""]:
+    """`rects_overlap` given each heading's cosine and sine.
+
+    Taking the trigonometry as input lets one rectangle be tested against many whose
+    cosines are computed once: the relative heading phi = theta_b - theta_a then needs
+    only products, and each rectangle's projection radius on the other's axes needs
+    only |cos phi| and |sin phi|."""
     pose_a, pose_b = jnp.asarray(pose_a), jnp.asarray(pose_b)
     half_a, half_b = jnp.asarray(size_a) / 2, jnp.asarray(size_b) / 2
-    ca, sa = jnp.cos(pose_a[2]), jnp.sin(pose_a[2])
-    phi = pose_b[2] - pose_a[2]
-    cp, sp = jnp.cos(phi), jnp.sin(phi)
+    cp, sp = cos_a * cos_b + sin_a * sin_b, cos_a * sin_b - sin_a * cos_b
     acp, asp = jnp.abs(cp), jnp.abs(sp)
     dx, dy = pose_b[0] - pose_a[0], pose_b[1] - pose_a[1]
-    gx, gy = ca * dx + sa * dy, -sa * dx + ca * dy  # gap in a's frame
+    gx, gy = cos_a * dx + sin_a * dy, -sin_a * dx + cos_a * dy  # gap in a's frame
     hx, hy = cp * gx + sp * gy, -sp * gx + cp * gy  # gap in b's frame
     on_a = (jnp.abs(gx) < half_a[0] + acp * half_b[0] + asp * half_b[1]) & (
         jnp.abs(gy) < half_a[1] + asp * half_b[0] + acp * half_b[1])

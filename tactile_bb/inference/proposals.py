@@ -12,10 +12,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from tactile_bb.geometry import rect_corners, rotation, wrap_angle
+from tactile_bb.geometry import CORNER_SIGNS, rect_corners, rotation, wrap_angle
 from tactile_bb.models import Board, Shapelets
 
-_CORNER_SIGNS = jnp.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 _MATCH_TOL = 1e-6
 
 
@@ -143,7 +142,7 @@ def table_means(leg_pose: Float[Array, "M 3"], table_size: Float[Array, "3"]) ->
     """Table poses putting corner c at each leg, turned by q quarter turns: [leg, c, q]."""
     quarter = jnp.arange(4) * (jnp.pi / 2)
     theta = wrap_angle(leg_pose[:, None, 2] + quarter[None, :])  # [M, 4q]
-    offset = _CORNER_SIGNS * table_size[:2] / 2  # [4c, 2]
+    offset = CORNER_SIGNS * table_size[:2] / 2  # [4c, 2]
     rotated = jnp.einsum("mqij,cj->mcqi", rotation(theta), offset)  # [M, 4c, 4q, 2]
     centre = leg_pose[:, None, None, :2] - rotated
     return jnp.concatenate([centre, jnp.broadcast_to(theta[:, None, :, None], centre.shape[:-1] + (1,))], -1)
@@ -162,7 +161,7 @@ def table_component_log_weights(board: Board, orphan, table_size, scales: Propos
     Works in each leg's frame, where the other corners sit at fixed offsets
     R(q pi/2)(o_c' - o_c), against each leg's ``neighbours`` nearest orphans (a
     function of the set of legs, so the proposal stays label-free)."""
-    offsets = _CORNER_SIGNS * table_size[:2] / 2  # [4, 2]
+    offsets = CORNER_SIGNS * table_size[:2] / 2  # [4, 2]
     quarter = rotation(jnp.arange(4) * (jnp.pi / 2))  # [4q, 2, 2]
     rel = offsets[None, :, :] - offsets[:, None, :]  # [c, c', 2]
     targets = jnp.einsum("qij,ckj->cqki", quarter, rel)  # [c, q, c', 2]
@@ -204,7 +203,7 @@ def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scale
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
     # Heading first, then the centre that puts the chosen corner on the leg.
     theta = wrap_angle(mean[2] + scales.table_theta * jax.random.normal(k_noise, ()))
-    offset = _CORNER_SIGNS[cq[0]] * table_size[:2] / 2
+    offset = jnp.asarray(CORNER_SIGNS)[cq[0]] * table_size[:2] / 2
     centre = board.leg_pose[j, :2] - rotation(theta) @ offset
     centre = centre + scales.table_xy * jax.random.normal(jax.random.fold_in(k_noise, 1), (2,))
     return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), jnp.concatenate([centre, theta[None]]))
@@ -225,7 +224,7 @@ def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scale
         return jnp.log((1 - weight) * data + weight * uniform)
     d_theta = wrap_angle(pose[2] - means[..., 2])
     log_theta = _log_normal(d_theta, 0.0, scales.table_theta)
-    offset = _CORNER_SIGNS * table_size[:2] / 2  # [c, 2]
+    offset = CORNER_SIGNS * table_size[:2] / 2  # [c, 2]
     rotated = rotation(pose[2]) @ offset.T  # [2, c]
     centre_mean = board.leg_pose[:, None, :2] - rotated.T[None]  # [M, c, 2]
     log_xy = jnp.sum(_log_normal(pose[:2], centre_mean, scales.table_xy), -1)  # [M, c]

@@ -19,6 +19,7 @@ from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference.tempering import TemperedTrace, run_tempered
 from tactile_bb.models import Board, validate_board, validate_shapelets
+from tactile_bb.parallel import shard_batch
 
 
 class MoveStats(eqx.Module):
@@ -221,6 +222,7 @@ def anneal_many(keys: Key[Array, " B"], params, shapelets, domains: Float[Array,
         raise ValueError(f"shapelets batch {batch} and domains {domains.shape} must match keys {keys.shape}")
     if int(num_chains) < 1:
         raise ValueError(f"num_chains must be >= 1, got {num_chains}")
+    keys, shapelets, domains = shard_batch((keys, shapelets, domains))
     return anneal_many_jit(keys, params, shapelets, domains, board, jnp.asarray(schedule), int(num_chains), config, record_trace)
 
 

@@ -22,8 +22,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from tactile_bb.geometry import rect_corners, rects_overlap, square_perimeter_distance, wrap_angle
+from tactile_bb.geometry import rect_corners, rects_overlap, rects_overlap_trig, square_perimeter_distance, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, TableRow, leg_row, table_row, validate_board, validate_shapelets
+from tactile_bb.parallel import shard_batch
 from tactile_bb.params import ModelParams
 
 _QUARTER = jnp.pi / 2
@@ -95,13 +96,36 @@ def table_extent(size: Float[Array, "3"]) -> Float[Array, "2"]:
     return size[:2] + size[2]
 
 
+def leg_overlap_counts(board: Board, legs: LegRow, exclude) -> Int[Array, " N"]:
+    """For each of ``N`` stacked legs, how many active legs other than slot ``exclude`` overlap it.
+
+    Separating axes specialised to squares, written over the board's columns: the
+    board's headings become cosines once, shared by all ``N`` queries, because
+    trigonometry and gathers dominate the cost of a local change.
+    """
+    x, y, heading = board.leg_pose[:, 0], board.leg_pose[:, 1], board.leg_pose[:, 2]
+    cos_b, sin_b = jnp.cos(heading), jnp.sin(heading)
+    half_b = board.leg_width / 2
+
+    def count(leg, skip):
+        cos_a, sin_a = jnp.cos(leg.pose[2]), jnp.sin(leg.pose[2])
+        half_a = leg.width / 2
+        # A square's projection radius on any axis at relative angle phi is
+        # half * (|cos phi| + |sin phi|).
+        spread = jnp.abs(cos_a * cos_b + sin_a * sin_b) + jnp.abs(cos_a * sin_b - sin_a * cos_b)
+        dx, dy = x - leg.pose[0], y - leg.pose[1]
+        reach_a, reach_b = half_a + spread * half_b, half_b + spread * half_a
+        hit = ((jnp.abs(cos_a * dx + sin_a * dy) < reach_a) & (jnp.abs(cos_a * dy - sin_a * dx) < reach_a)
+               & (jnp.abs(cos_b * dx + sin_b * dy) < reach_b) & (jnp.abs(cos_b * dy - sin_b * dx) < reach_b))
+        others = board.leg_active & (jnp.arange(board.max_legs) != skip)
+        return jnp.where(leg.active, jnp.sum(hit & others), 0)
+
+    return jax.vmap(count)(legs, jnp.broadcast_to(exclude, legs.active.shape))
+
+
 def leg_overlap_count(board: Board, leg: LegRow, exclude) -> Int[Array, ""]:
     """How many active legs other than slot ``exclude`` overlap ``leg``."""
-    hits = jax.vmap(lambda p, w: rects_overlap(leg.pose, jnp.stack([leg.width, leg.width]), p, jnp.stack([w, w])))(
-        board.leg_pose, board.leg_width
-    )
-    others = board.leg_active & (jnp.arange(board.max_legs) != exclude)
-    return jnp.where(leg.active, jnp.sum(hits & others), 0)
+    return leg_overlap_counts(board, jax.tree.map(lambda x: x[None], leg), exclude)[0]
 
 
 def table_overlap_count(board: Board, table: TableRow, exclude) -> Int[Array, ""]:
@@ -146,7 +170,7 @@ def log_joint_terms(params: ModelParams, board: Board, shapelets: Shapelets) -> 
     shapelet_part = jnp.sum(shapelet_log_likelihood(params, board, shapelets))
     # Each overlapping pair is seen from both ends.
     table_pairs = jnp.sum(jax.vmap(lambda t, k: table_overlap_count(board, t, k))(tables, jnp.arange(K))) // 2
-    leg_pairs = jnp.sum(jax.vmap(lambda leg, j: leg_overlap_count(board, leg, j))(legs, jnp.arange(M))) // 2
+    leg_pairs = jnp.sum(leg_overlap_counts(board, legs, jnp.arange(M))) // 2
     overlaps = (table_pairs + leg_pairs) * jnp.log(params.eps_o)
     return LogJointTerms(table_part, leg_part, shapelet_part, overlaps)
 
@@ -175,6 +199,8 @@ def evaluate_log_joint(params: ModelParams, board: Board, shapelets: Shapelets) 
     batch = board.table_pose.shape[:-2]
     if shapelets.xy.shape[:-2] != batch:
         raise ValueError(f"shapelets batch shape {shapelets.xy.shape[:-2]} does not match board batch shape {batch}")
+    if batch:
+        board, shapelets = shard_batch((board, shapelets))
     return _log_joint_batched(params, board, shapelets)
 
 
@@ -200,18 +226,27 @@ def delta_leg(
     """
     old = leg_row(board, j)
     d_prior = leg_log_prior(params, board, new) - leg_log_prior(params, board, old)
-    d_overlap = (leg_overlap_count(board, new, j) - leg_overlap_count(board, old, j)) * jnp.log(params.eps_o)
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), new, old)
+    new_hits, old_hits = leg_overlap_counts(board, both, j)
+    d_overlap = (new_hits - old_hits) * jnp.log(params.eps_o)
 
-    def table_change(k):
-        before = corner_counts(board, k)
-        after = before - leg_corner_contribution(old, k) + leg_corner_contribution(new, k)
-        row = table_row(board, jnp.clip(k, 0, board.max_tables - 1))
-        change = table_log_terms(params, row, after) - table_log_terms(params, row, before)
-        return jnp.where(k >= 0, change, 0.0)
+    # Only the counts at the leg's old and new corners change: a removal from a corner
+    # holding n legs frees it when n == 1 and ends n - 1 clashes; an addition to a
+    # corner holding n fills it when n == 0 and starts n clashes.
+    def corner_count(k, c):
+        return jnp.sum(board.leg_active & (board.leg_parent == k) & (board.leg_corner == c))
 
-    k_old = jnp.where(old.active, old.parent, -1)
-    k_new = jnp.where(new.active, new.parent, -1)
-    d_tables = table_change(k_old) + jnp.where(k_new != k_old, table_change(k_new), 0.0)
+    def parent_table(leg):
+        k = jnp.clip(leg.parent, 0, board.max_tables - 1)
+        return jnp.where(leg.active & (leg.parent >= 0) & board.table_active[k], leg.parent, -1)
+
+    k_old, k_new = parent_table(old), parent_table(new)
+    n_old = corner_count(k_old, old.corner)
+    n_new = corner_count(k_new, new.corner) - ((k_new == k_old) & (new.corner == old.corner) & (k_old >= 0))
+    log_eps_a, log_eps_c = jnp.log(params.eps_a), jnp.log(params.eps_c)
+    removal = jnp.where(k_old >= 0, jnp.where(n_old == 1, log_eps_a, 0.0) - (n_old - 1) * log_eps_c, 0.0)
+    addition = jnp.where(k_new >= 0, jnp.where(n_new == 0, -log_eps_a, 0.0) + n_new * log_eps_c, 0.0)
+    d_tables = removal + addition
 
     old_terms = leg_shapelet_log_terms(params, shapelets, old)
     new_terms = leg_shapelet_log_terms(params, shapelets, new)

@@ -1,0 +1,53 @@
+"""Spreading batches over devices: every GPU of a host, or every core of a CPU.
+
+XLA runs one CPU computation on one core; exposing the cores as separate CPU
+devices (``use_cpu_cores``) and splitting a batch's leading axis over them
+(``shard_batch``) lets the batched entry points (``evaluate_log_joint``,
+``anneal_many`` and so the 400-pose map) use all of them. Results do not depend on
+the split: batch elements never interact.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+
+def use_cpu_cores(count: int | None = None, warn: bool = True) -> bool:
+    """Expose ``count`` CPU cores (default: all) as separate JAX CPU devices.
+
+    Must run before JAX first touches a device (the CLI calls it at start-up).
+    Returns whether it took effect; a late call changes nothing (and warns if ``warn``).
+    """
+    count = int(os.cpu_count() or 1) if count is None else int(count)
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # JAX refuses once its backends exist
+        if warn:
+            warnings.warn("use_cpu_cores: JAX devices already exist; call it before any JAX computation",
+                          stacklevel=2)
+        return False
+    return True
+
+
+def shard_batch(tree, batch_size: int | None = None):
+    """Place every array of ``tree`` split along its leading (batch) axis over all local devices.
+
+    Leaves the tree as it is on one device, or when the batch (``batch_size``, else the
+    first leaf's leading length) does not divide evenly over the devices.
+    """
+    devices = jax.local_devices()
+    leaves = jax.tree.leaves(tree)
+    if len(devices) == 1 or not leaves:
+        return tree
+    batch = batch_size if batch_size is not None else np.shape(leaves[0])[0]
+    if batch % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
