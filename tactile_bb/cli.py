@@ -83,6 +83,40 @@ def cmd_arena(args) -> int:
     return 0
 
 
+def cmd_physics_dataset(args) -> int:
+    from tactile_bb.sim.datasets import orientation_dataset, radial_dataset, save_dataset
+
+    make = radial_dataset if args.kind == "radial" else orientation_dataset
+    print(f"simulating the {args.kind} dataset ({args.backend} backend, seed {args.seed}) ...", flush=True)
+    data = make(seed=args.seed, repeats=args.repeats, backend=args.backend) if args.repeats else \
+        make(seed=args.seed, backend=args.backend)
+    npz, meta = save_dataset(data, args.out, args.kind)
+    print(f"wrote {npz} ({data['counts'].shape[0]} runs) and {meta}")
+    return 0
+
+
+def cmd_sensing_report(args) -> int:
+    from tactile_bb.sensing.report import format_report, sensing_report
+    from tactile_bb.sim.datasets import load_dataset, orientation_dataset, radial_dataset, save_dataset
+    from tactile_bb.sweep import write_json_atomic
+
+    out = Path(args.out)
+    data = {}
+    for kind, make in (("radial", radial_dataset), ("orientation", orientation_dataset)):
+        path = Path(args.data) / f"{kind}.npz" if args.data else None
+        if path is not None and path.exists():
+            data[kind] = load_dataset(path)
+        else:
+            print(f"simulating the {kind} dataset (C backend, seed {args.seed}) ...", flush=True)
+            data[kind] = make(seed=args.seed)
+            save_dataset(data[kind], out, kind)
+    report = sensing_report(data["radial"], data["orientation"], seed=args.seed)
+    write_json_atomic(out / "sensing.json", report)
+    print(format_report(report))
+    print(f"wrote {out / 'sensing.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tactile-bb", description="Bayesian blackboard mapping from whisker touch")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -104,6 +138,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_sweep)
+
+    p = sub.add_parser("physics-dataset", help="simulate whisker strain datasets (MuJoCo)")
+    p.add_argument("--kind", choices=("radial", "orientation"), required=True)
+    p.add_argument("--backend", choices=("c", "mjx"), default="c")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=0, help="runs per point or angle (default: the paper's)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_physics_dataset)
+
+    p = sub.add_parser("sensing-report", help="cross-validate the paper's classifiers and ours")
+    p.add_argument("--data", help="folder with radial.npz and orientation.npz (simulated if absent)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_sensing_report)
 
     p = sub.add_parser("arena", help="write the built-in or a random arena as JSON")
     p.add_argument("--paper", action="store_true")

@@ -178,7 +178,7 @@ def test_table_pose_marginal_matches_emcee():
     walkers = 64
     p0 = start + 1e-3 * rng.normal(size=(walkers, start.size))
     sampler = emcee.EnsembleSampler(walkers, start.size, lambda x: np.asarray(log_prob(jnp.asarray(x))), vectorize=True)
-    sampler._random = np.random.mtrand.RandomState(5)
+    sampler.random_state = np.random.RandomState(5).get_state()
     sampler.run_mcmc(p0, 6000, progress=False)
     theirs = sampler.get_chain(discard=2000)[:, :, :3]  # [T, W, 3]
     for d in range(3):
