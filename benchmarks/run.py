@@ -93,9 +93,10 @@ def bench_logdensity(batches, quick):
         j = jnp.arange(n) % 48
         new = jax.vmap(lambda b, jj: leg_row(b, jj))(boards, j)
         new = tbb.LegRow(new.pose + 0.05, new.width, new.texture, new.parent, new.corner, new.active)
-        boards, shapelets, sums, j, new = shard_batch((boards, shapelets, sums, j, new))
+        # The full log-joint runs on one device: its chunked lax.map does not shard well.
         t_full = timed(full, boards, shapelets, repeats=2 if quick else 5)
-        t_local = timed(local, boards, shapelets, sums, j, new, repeats=2 if quick else 5)
+        args = shard_batch((boards, shapelets, sums, j, new))
+        t_local = timed(local, *args, repeats=2 if quick else 5)
         yield ("logdensity_full", n, n / t_full, "evaluations/s")
         yield ("logdensity_local", n, n / t_local, "evaluations/s")
 
@@ -139,11 +140,55 @@ def bench_map(quick):
     return [("map_400_poses", 400, second, "s"), ("map_400_poses_compile", 400, max(first - second, 0.0), "s")]
 
 
+def physics_inputs(batch, steps):
+    """A post pressed across the whisker at a per-run depth: every run in contact."""
+    from tactile_bb.sim.physics import planar_quat
+
+    depth = np.linspace(0.002, 0.006, batch)[:, None]
+    y = 0.004 - depth * np.linspace(0.0, 1.0, steps)[None]
+    pos = np.stack([np.full((batch, steps), 0.1), y, np.zeros((batch, steps))], -1)
+    return pos, planar_quat(np.zeros((batch, steps)))
+
+
+def bench_physics(quick):
+    """Whisker-model physics steps per second: the C rollout on every core, and MJX on a GPU."""
+    import os
+
+    from tactile_bb.sim.physics import mjx_rollout_fn, rollout_c
+    from tactile_bb.sim.whisker import POLE, WhiskerSpec
+
+    spec = WhiskerSpec()
+    steps = 400
+    batch = 256 if quick else 1024
+    pos, quat = physics_inputs(batch, steps)
+    rollout_c(spec, pos[:8], quat[:8], POLE)  # warm-up
+    start = time.perf_counter()
+    rollout_c(spec, pos, quat, POLE)
+    elapsed = time.perf_counter() - start
+    yield (f"physics_c_steps_{os.cpu_count()}cores", batch, batch * steps / elapsed, "steps/s")
+    if jax.devices()[0].platform == "cpu":
+        return  # MJX on a CPU is orders of magnitude slower than the C engine
+    for impl in ("jax", "warp"):
+        try:
+            fn = mjx_rollout_fn(spec, POLE, impl=impl)
+        except Exception as err:  # the Warp implementation needs the mujoco-warp package
+            print(f"physics_mjx_steps[{impl}]: not run ({type(err).__name__}: {err})", flush=True)
+            continue
+        for n in ([1024] if quick else [1024, 8192, 32768]):
+            p, q = physics_inputs(n, steps)
+            p, q = jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32)
+            t = timed(fn, p, q, repeats=2, min_time=0.0)
+            yield (f"physics_mjx_steps_{impl}", n, n * steps / t, "steps/s")
+
+
 BENCHES = {
-    "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
+    # 8192 boards: the chunked full log-joint took over 6 minutes on the 2-core CPU.
+    "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick or jax.devices()[0].platform == "cpu"
+                                                 else [1, 64, 1024, 8192], quick),
     "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192]
                                            + ([65536] if jax.devices()[0].platform != "cpu" else []), quick),
     "map": bench_map,
+    "physics": bench_physics,
 }
 
 

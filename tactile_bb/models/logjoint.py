@@ -252,7 +252,7 @@ def delta_leg(
     new_terms = leg_shapelet_log_terms(params, shapelets, new)
     # Clamp at the null floor: subtracting cached contributions may drift below it.
     new_sums = jnp.maximum(cause_sums - jnp.exp(old_terms) + jnp.exp(new_terms), params.c_S)
-    d_shapelets = jnp.sum(jnp.where(shapelets.mask, jnp.log(new_sums) - jnp.log(cause_sums), 0.0))
+    d_shapelets = jnp.sum(jnp.where(shapelets.mask, jnp.log(new_sums / cause_sums), 0.0))  # one log per shapelet
     return d_prior + d_overlap + d_tables + d_shapelets, new_sums
 
 
