@@ -72,8 +72,9 @@ def batch_scenes(n, seed=0):
     rng = np.random.default_rng(seed)
     scenes = [random_scene(rng, num_tables=12, num_orphans=8, **PAPER_SIZES) for _ in range(min(n, 64))]
     scenes = [scenes[i % len(scenes)] for i in range(n)]
-    boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in scenes])
-    shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in scenes])
+    # Stacked in NumPy: thousands of small device arrays stack slowly in JAX.
+    boards = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])), *[b for b, _ in scenes])
+    shapelets = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])), *[s for _, s in scenes])
     return boards, shapelets
 
 
@@ -182,9 +183,7 @@ def bench_physics(quick):
 
 
 BENCHES = {
-    # 8192 boards: the chunked full log-joint took over 6 minutes on the 2-core CPU.
-    "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick or jax.devices()[0].platform == "cpu"
-                                                 else [1, 64, 1024, 8192], quick),
+    "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
     "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192]
                                            + ([65536] if jax.devices()[0].platform != "cpu" else []), quick),
     "map": bench_map,
