@@ -23,10 +23,11 @@ def radial_features(data: dict):
     return features[:, 0], np.asarray(ours_design(features))
 
 
-def radial_report(data: dict, seed: int = 0) -> dict:
+def radial_report(data: dict, seed: int = 0, features=None) -> dict:
     """Cross-validated standard error (mm) per whisker and for all together, both
-    methods, and the speed-confound ablation (fit on the slower half, test on the faster)."""
-    f1, ours = radial_features(data)
+    methods, and the speed-confound ablation (fit on the slower half, test on the faster).
+    ``features``: ``radial_features(data)`` if already computed."""
+    f1, ours = radial_features(data) if features is None else features
     target = np.asarray(data["distance_from_tip_mm"], float)
     whisker = np.asarray(data["whisker"])
     out = {}
@@ -86,9 +87,10 @@ def calibration_posterior(f1, distance_mm, seed: int = 0, num_walkers: int = 16,
 
 def sensing_report(radial: dict, orientation: dict, seed: int = 0) -> dict:
     """Everything ``tactile-bb sensing-report`` prints and writes (plain data)."""
-    rad = radial_report(radial, seed)
+    features = radial_features(radial)
+    rad = radial_report(radial, seed, features)
     ori = orientation_report(orientation)
-    f1, _ = radial_features(radial)
+    f1 = features[0]
     whisker = np.asarray(radial["whisker"])
     sigma_r = {}
     for w in np.unique(whisker):
