@@ -111,6 +111,13 @@ def sampler_problem():
 
 def bench_sampler(chains, quick):
     problem, board = sampler_problem()
+    # The reference first, on an idle machine: straight after a big JAX run, XLA's
+    # worker threads still hold the cores for a while and halve the NumPy rate.
+    rng = np.random.default_rng(0)
+    ref_steps = 100 if quick else 600
+    start = time.perf_counter()
+    reference_sampler(rng, problem.params, board, problem.shapelets, ref_steps)
+    reference = ("sampler_reference_proposals", 1, ref_steps / (time.perf_counter() - start), "proposals/s")
     config = SamplerConfig()
     for n in chains:
         # Enough steps that every move type is drawn many times; fewer for big batches.
@@ -118,12 +125,7 @@ def bench_sampler(chains, quick):
         run = jax.jit(lambda k: _anneal(k, problem, board, jnp.ones(steps), n, config, False).states.log_joint)
         t = timed(run, jax.random.key(0), repeats=1 if n >= 1024 else 3, min_time=0.0)
         yield ("sampler_proposals", n, n * steps / t, "proposals/s")
-    rng = np.random.default_rng(0)
-    ref_steps = 100 if quick else 300
-    start = time.perf_counter()
-    reference_sampler(rng, problem.params, board, problem.shapelets, ref_steps)
-    elapsed = time.perf_counter() - start
-    yield ("sampler_reference_proposals", 1, ref_steps / elapsed, "proposals/s")
+    yield reference
 
 
 def bench_map(quick):

@@ -68,15 +68,32 @@ def square_perimeter_distance(
     normal is at ``theta + m*pi/2``. Points inside the square are measured to the
     perimeter too (distance >= 0 either way).
     """
-    p = to_local(point, pose)
+    point = jnp.asarray(point)
+    return square_perimeter_distances(point[0], point[1], pose, side)
+
+
+def square_perimeter_distances(
+    x: Float[ArrayLike, "*n"], y: Float[ArrayLike, "*n"], pose: Float[ArrayLike, "3"], side: ArrayLike
+) -> tuple[Float[Array, "*n"], Int[Array, "*n"]]:
+    """`square_perimeter_distance` for many points given as coordinate arrays ``x``, ``y``.
+
+    Coordinates stay separate arrays: on CPUs, stacked ``[..., 2]`` points and their
+    reductions over the last axis vectorise several times worse."""
+    pose = jnp.asarray(pose)
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    dx, dy = jnp.asarray(x) - pose[0], jnp.asarray(y) - pose[1]
+    px, py = c * dx + s * dy, c * dy - s * dx
     half = jnp.asarray(side) / 2
-    excess = jnp.abs(p) - half
-    outside = jnp.sqrt(jnp.sum(jnp.maximum(excess, 0.0) ** 2) + 1e-300)
-    inside = -jnp.max(excess)
-    dist = jnp.where(jnp.max(excess) > 0, outside, inside)
-    # The nearest side maximises the projection on its outward normal.
-    projections = jnp.stack([p[0], p[1], -p[0], -p[1]])
-    return dist, jnp.argmax(projections).astype(jnp.int32)
+    ex, ey = jnp.abs(px) - half, jnp.abs(py) - half
+    worst = jnp.maximum(ex, ey)
+    outside = jnp.sqrt(jnp.maximum(ex, 0.0) ** 2 + jnp.maximum(ey, 0.0) ** 2 + 1e-300)
+    dist = jnp.where(worst > 0, outside, -worst)
+    # The nearest side maximises the projection on its outward normal: argmax over
+    # (px, py, -px, -py), first index on ties.
+    m, best = jnp.zeros(px.shape, jnp.int32), px
+    for index, value in ((1, py), (2, -px), (3, -py)):
+        m, best = jnp.where(value > best, index, m), jnp.maximum(value, best)
+    return dist, m
 
 
 def rects_overlap(

@@ -2,8 +2,8 @@
 
 Each kernel is valid alone: a self-reverse move (random walks, re-parenting) or one
 involutive pair of mutually reverse moves (birth/death of orphan legs, of child legs,
-of tables with the legs they adopt) that draws a direction bit, builds the proposal
-either way and pays one local delta. Kernels follow
+of tables with the legs they adopt) that draws a direction bit, builds that side's
+proposal (under ``vmap`` both sides, selected per chain) and pays one local delta. Kernels follow
 ``kernel(key, state, problem, beta, config) -> (state, MoveInfo)`` for one chain;
 the driver vmaps them over chains and scans over steps.
 
@@ -223,8 +223,13 @@ def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent,
     delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
     new_board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), set_table(state.board, k, new_row), (parent, corner))
     if config.support == "linked":
-        touched = (state.board.leg_parent == k) | (parent == k)
-        placed = jax.vmap(lambda j: _leg_placed(config, new_board, state.leg_linked, j))(jnp.arange(new_board.max_legs))
+        # Only legs of slot k (before or after) can change placement: `_leg_placed`
+        # over the board's columns, with the new table's corners computed once.
+        touched = state.board.leg_active & ((state.board.leg_parent == k) | (parent == k))
+        corners = rect_corners(new_row.pose, new_row.size[0], new_row.size[1])[jnp.clip(corner, 0, 3)]  # [M, 2]
+        near = ((corners[:, 0] - new_board.leg_pose[:, 0]) ** 2 + (corners[:, 1] - new_board.leg_pose[:, 1]) ** 2
+                < config.adopt_radius**2)
+        placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
     state = _commit(state, accept, new_board, state.cause_sums, state.leg_linked, delta)
@@ -249,26 +254,24 @@ def leg_birth_death(key, state: ChainState, problem: Problem, beta, config: Samp
     """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death."""
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params, sh = state.board, problem.params, problem.shapelets
-    birth = jax.random.bernoulli(k_dir)
     orphans = _orphans(board)
-    # Birth side.
-    free, full = _first_free(board.leg_active)
-    pose = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
-    log_q_birth = Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
-    n_orphans = jnp.sum(orphans)
-    birth_ratio = -jnp.log(n_orphans + 1.0) - log_q_birth
-    birth_valid = ~full
-    # Death side.
-    victim, count = Q.choose(k_pick, orphans)
-    dead_pose = board.leg_pose[victim]
-    death_ratio = Q.log_q_orphan_leg(dead_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates) + jnp.log(jnp.maximum(count, 1))
-    death_valid = count > 0
-    j = jnp.where(birth, free, victim)
-    new_row = jnp.where(birth, 1, 0)
-    row = _new_leg(params, jnp.where(birth, pose, dead_pose), -1, -1, new_row.astype(bool))
-    return _leg_move(k_acc, state, problem, beta, config, j, row,
-                     jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, death_valid), 0,
-                     overflow=birth & full)
+    log_q = lambda pose: Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain,
+                                            problem.leg_candidates)
+
+    def birth_side():
+        free, full = _first_free(board.leg_active)
+        pose = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
+        ratio = -jnp.log(jnp.sum(orphans) + 1.0) - log_q(pose)
+        return free, _new_leg(params, pose, -1, -1, True), ratio, ~full, full
+
+    def death_side():
+        victim, count = Q.choose(k_pick, orphans)
+        dead_pose = board.leg_pose[victim]
+        ratio = log_q(dead_pose) + jnp.log(jnp.maximum(count, 1))
+        return victim, _new_leg(params, dead_pose, -1, -1, False), ratio, count > 0, jnp.asarray(False)
+
+    j, row, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
+    return _leg_move(k_acc, state, problem, beta, config, j, row, ratio, valid, 0, overflow=overflow)
 
 
 def child_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
@@ -277,38 +280,39 @@ def child_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
     k_dir, k_table, k_corner, k_pose, k_pick, k_acc = jax.random.split(key, 6)
     board, params = state.board, problem.params
     discrete = problem.leg_candidates is not None
-    birth = jax.random.bernoulli(k_dir)
     parented = board.leg_active & ~_orphans(board)
-    n_parented = jnp.sum(parented)
-    k, n_tables = Q.choose(k_table, board.table_active)
-    corner = jax.random.randint(k_corner, (), 0, 4)
-    mean = Q.child_leg_mean(board.table_pose[k], board.table_size[k], corner)
-    pose = Q.sample_child_leg(k_pose, mean, config.scales, discrete)
-    free, full = _first_free(board.leg_active)
-    log_q_fwd = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0) + Q.log_q_child_leg(pose, mean, config.scales, discrete)
-    birth_ratio = -jnp.log(n_parented + 1.0) - log_q_fwd
-    birth_valid = (n_tables > 0) & ~full
-    victim, count = Q.choose(k_pick, parented)
-    vk, vc = board.leg_parent[victim], board.leg_corner[victim]
-    vmean = Q.child_leg_mean(board.table_pose[jnp.clip(vk, 0)], board.table_size[jnp.clip(vk, 0)], jnp.clip(vc, 0, 3))
-    death_ratio = (-jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)
-                   + Q.log_q_child_leg(board.leg_pose[victim], vmean, config.scales, discrete) + jnp.log(jnp.maximum(count, 1)))
-    j = jnp.where(birth, free, victim)
-    row = jnp.where(birth, 1, 0).astype(bool)
-    new_row = _new_leg(params, jnp.where(birth, pose, board.leg_pose[victim]),
-                       jnp.where(birth, k, vk), jnp.where(birth, corner, vc), row)
-    return _leg_move(k_acc, state, problem, beta, config, j, new_row,
-                     jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, count > 0), 1,
-                     overflow=birth & full & (n_tables > 0))
+    n_tables = jnp.sum(board.table_active)
+    log_pick = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)  # a table, then a corner
+
+    def birth_side():
+        k, _ = Q.choose(k_table, board.table_active)
+        corner = jax.random.randint(k_corner, (), 0, 4)
+        mean = Q.child_leg_mean(board.table_pose[k], board.table_size[k], corner)
+        pose = Q.sample_child_leg(k_pose, mean, config.scales, discrete)
+        free, full = _first_free(board.leg_active)
+        ratio = -jnp.log(jnp.sum(parented) + 1.0) - log_pick - Q.log_q_child_leg(pose, mean, config.scales, discrete)
+        return free, _new_leg(params, pose, k, corner, True), ratio, (n_tables > 0) & ~full, full & (n_tables > 0)
+
+    def death_side():
+        victim, count = Q.choose(k_pick, parented)
+        vk, vc = board.leg_parent[victim], board.leg_corner[victim]
+        vmean = Q.child_leg_mean(board.table_pose[jnp.clip(vk, 0)], board.table_size[jnp.clip(vk, 0)], jnp.clip(vc, 0, 3))
+        ratio = (log_pick + Q.log_q_child_leg(board.leg_pose[victim], vmean, config.scales, discrete)
+                 + jnp.log(jnp.maximum(count, 1)))
+        return victim, _new_leg(params, board.leg_pose[victim], vk, vc, False), ratio, count > 0, jnp.asarray(False)
+
+    j, row, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
+    return _leg_move(k_acc, state, problem, beta, config, j, row, ratio, valid, 1, overflow=overflow)
 
 
 def adoption(board: Board, table_pose, table_size, k, orphans, radius):
     """Deterministic rule A(T): every orphan leg within ``radius`` of a corner of the
     table joins it at its nearest corner. Returns the new (parent, corner) arrays."""
     corners = rect_corners(table_pose, table_size[0], table_size[1])  # [4, 2]
-    dist = jnp.linalg.norm(board.leg_pose[:, None, :2] - corners[None], axis=-1)  # [M, 4]
-    nearest = jnp.argmin(dist, -1).astype(jnp.int32)
-    adopt = orphans & (jnp.min(dist, -1) < radius)
+    dist2 = ((board.leg_pose[:, 0, None] - corners[:, 0]) ** 2
+             + (board.leg_pose[:, 1, None] - corners[:, 1]) ** 2)  # [M, 4], x and y apart: see table_components
+    nearest = jnp.argmin(dist2, -1).astype(jnp.int32)
+    adopt = orphans & (jnp.min(dist2, -1) < radius**2)
     return jnp.where(adopt, k, board.leg_parent), jnp.where(adopt, nearest, board.leg_corner), adopt
 
 
@@ -319,39 +323,38 @@ def table_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params = state.board, problem.params
     size = params.table_size.astype(board.table_pose.dtype)
-    birth = jax.random.bernoulli(k_dir)
     orphans = _orphans(board)
     n_tables = jnp.sum(board.table_active)
-    # Birth side.
-    free, full = _first_free(board.table_active)
-    log_p = Q.component_log_probs(board, orphans, size, config.scales)  # shared by sampling and density
-    pose = Q.sample_table(k_pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates, log_p)
-    b_parent, b_corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
-    log_q_fwd = Q.log_q_table(pose, board, orphans, size, config.scales, problem.domain, problem.table_candidates, log_p)
-    birth_ratio = -jnp.log(n_tables + 1.0) - log_q_fwd
-    birth_valid = ~full
-    # Death side: orphan the children, then check that A would take exactly them back.
-    k, count = Q.choose(k_pick, board.table_active)
-    children = board.leg_active & (board.leg_parent == k)
-    d_parent = jnp.where(children, -1, board.leg_parent)
-    d_corner = jnp.where(children, -1, board.leg_corner)
-    after = eqx.tree_at(lambda b: (b.table_active, b.leg_parent, b.leg_corner), board,
-                        (board.table_active.at[k].set(False), d_parent, d_corner))
-    after_orphans = _orphans(after)
-    r_parent, r_corner, _ = adoption(after, board.table_pose[k], board.table_size[k], k, after_orphans, config.adopt_radius)
-    reversible = jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
-    log_q_rev = Q.log_q_table(board.table_pose[k], after, after_orphans, board.table_size[k], config.scales, problem.domain,
-                          problem.table_candidates)
-    death_ratio = log_q_rev + jnp.log(jnp.maximum(count, 1.0))
-    death_valid = (count > 0) & reversible
-    slot = jnp.where(birth, free, k)
-    row = TableRow(jnp.where(birth, pose, board.table_pose[k]), jnp.where(birth, size, board.table_size[k]),
-                   jnp.zeros((), pose.dtype), birth)
-    parent = jnp.where(birth, b_parent, d_parent)
-    corner = jnp.where(birth, b_corner, d_corner)
-    return _table_move(k_acc, state, problem, beta, config, slot, row, parent, corner,
-                       jnp.where(birth, birth_ratio, death_ratio), jnp.where(birth, birth_valid, death_valid), 2,
-                       overflow=birth & full)
+
+    def birth_side():
+        free, full = _first_free(board.table_active)
+        components = Q.table_components(board, orphans, size, config.scales)
+        pose = Q.sample_table(k_pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
+        parent, corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
+        log_q = Q.log_q_table(pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
+        row = TableRow(pose, size, jnp.zeros((), pose.dtype), jnp.asarray(True))
+        return free, row, parent, corner, -jnp.log(n_tables + 1.0) - log_q, ~full, full
+
+    def death_side():
+        # Orphan the children, then check that A would take exactly them back.
+        k, count = Q.choose(k_pick, board.table_active)
+        children = board.leg_active & (board.leg_parent == k)
+        parent = jnp.where(children, -1, board.leg_parent)
+        corner = jnp.where(children, -1, board.leg_corner)
+        after = eqx.tree_at(lambda b: (b.table_active, b.leg_parent, b.leg_corner), board,
+                            (board.table_active.at[k].set(False), parent, corner))
+        after_orphans = _orphans(after)
+        r_parent, r_corner, _ = adoption(after, board.table_pose[k], board.table_size[k], k, after_orphans,
+                                         config.adopt_radius)
+        reversible = jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
+        components = Q.table_components(after, after_orphans, board.table_size[k], config.scales)
+        log_q_rev = Q.log_q_table(board.table_pose[k], after, components, board.table_size[k], config.scales,
+                                  problem.domain, problem.table_candidates)
+        row = TableRow(board.table_pose[k], board.table_size[k], jnp.zeros((), size.dtype), jnp.asarray(False))
+        return k, row, parent, corner, log_q_rev + jnp.log(jnp.maximum(count, 1.0)), (count > 0) & reversible, jnp.asarray(False)
+
+    slot, row, parent, corner, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
+    return _table_move(k_acc, state, problem, beta, config, slot, row, parent, corner, ratio, valid, 2, overflow=overflow)
 
 
 def reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
@@ -362,7 +365,8 @@ def reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConf
     board = state.board
     j, n_legs = Q.choose(k_leg, board.leg_active)
     corners = jax.vmap(lambda p, s: rect_corners(p, s[0], s[1]))(board.table_pose, board.table_size)  # [K, 4, 2]
-    near = (jnp.linalg.norm(corners - board.leg_pose[j, :2], axis=-1) < config.adopt_radius) & board.table_active[:, None]
+    dist2 = (corners[..., 0] - board.leg_pose[j, 0]) ** 2 + (corners[..., 1] - board.leg_pose[j, 1]) ** 2
+    near = (dist2 < config.adopt_radius**2) & board.table_active[:, None]
     near = jnp.concatenate([jnp.ones(1, bool), near.reshape(-1)])  # option 0 is the null cause
     old = leg_row(board, j)
     has_parent = (old.parent >= 0) & board.table_active[jnp.clip(old.parent, 0)]

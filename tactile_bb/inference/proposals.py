@@ -10,6 +10,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from tactile_bb.geometry import CORNER_SIGNS, rect_corners, rotation, wrap_angle
@@ -34,7 +35,7 @@ class ProposalScales(eqx.Module):
     uniform_weight: float = eqx.field(static=True, default=0.1)  # births uniform over the domain
     corner_boost: float = eqx.field(static=True, default=2.0)  # log-weight per corner a table would fill
     corner_radius: float = eqx.field(static=True, default=0.6)
-    neighbours: int = eqx.field(static=True, default=6)  # orphans checked per leg for the weights
+    max_partners: int = eqx.field(static=True, default=16)  # orphans compared pairwise for the weights
 
 
 def in_domain(pose, domain: Float[Array, "4"]) -> Bool[Array, ""]:
@@ -69,10 +70,22 @@ def _matches(pose, candidates):
 
 
 def choose(key: PRNGKeyArray, mask: Bool[Array, " N"]) -> tuple[Int[Array, ""], Int[Array, ""]]:
-    """Uniform index among ``mask``'s true entries, and how many there are."""
-    count = jnp.sum(mask)
-    noise = jax.random.gumbel(key, mask.shape)
-    return jnp.argmax(jnp.where(mask, noise, -jnp.inf)).astype(jnp.int32), count
+    """Uniform index among ``mask``'s true entries (0 if none), and how many there are.
+
+    One random integer and a cumulative count: Gumbel noise over the whole mask would
+    cost a random draw per slot."""
+    rank = jnp.cumsum(mask)
+    count = rank[-1]
+    pick = jax.random.randint(key, (), 0, jnp.maximum(count, 1))
+    return jnp.argmax(rank > pick).astype(jnp.int32), count
+
+
+def categorical(key: PRNGKeyArray, log_p: Float[Array, " N"]) -> Int[Array, ""]:
+    """An index drawn with probabilities ``exp(log_p)`` (normalised or not), by inverting
+    the cumulative sum with one uniform draw."""
+    cdf = jnp.cumsum(jnp.exp(log_p - jnp.max(log_p)))
+    u = jax.random.uniform(key, (), cdf.dtype) * cdf[-1]
+    return jnp.minimum(jnp.sum(cdf <= u), log_p.shape[0] - 1).astype(jnp.int32)
 
 
 # ------------------------------------------------------------------ orphan-leg births
@@ -103,7 +116,7 @@ def log_q_orphan_leg(pose, shapelets, leg_width, scales: ProposalScales, domain,
         return jnp.where(jnp.any(_matches(pose, leg_candidates)), -jnp.log(leg_candidates.shape[0]), -jnp.inf)
     means = shapelet_leg_means(shapelets, leg_width)
     per = (
-        jnp.sum(_log_normal(pose[:2], means[:, :2], scales.birth_xy), -1)
+        _log_normal(pose[0], means[:, 0], scales.birth_xy) + _log_normal(pose[1], means[:, 1], scales.birth_xy)
         + _log_normal(wrap_angle(pose[2] - means[:, 2]), 0.0, scales.birth_theta)
     )
     per = jnp.where(shapelets.mask, per, -jnp.inf)
@@ -153,51 +166,82 @@ def _nearest(poses, candidates):
     return jnp.argmin(gap, -1)
 
 
-def table_component_log_weights(board: Board, orphan, table_size, scales: ProposalScales) -> Float[Array, "M 4 4"]:
-    """Data-driven ("Hough-like") weights of the table proposal's components
-    (orphan leg j at corner c, quarter turn q): ``corner_boost`` per other corner of
-    the resulting table that an orphan already fills; -inf for legs with parents.
+def _corner_offset_table():
+    """The other corners' offsets from corner c of a table turned by q quarter turns, in
+    the frame of the leg at c, as integer combinations ``A @ (width, breadth)``.
 
-    Works in each leg's frame, where the other corners sit at fixed offsets
-    R(q pi/2)(o_c' - o_c), against each leg's ``neighbours`` nearest orphans (a
-    function of the set of legs, so the proposal stays label-free)."""
-    offsets = CORNER_SIGNS * table_size[:2] / 2  # [4, 2]
-    quarter = rotation(jnp.arange(4) * (jnp.pi / 2))  # [4q, 2, 2]
-    rel = offsets[None, :, :] - offsets[:, None, :]  # [c, c', 2]
-    targets = jnp.einsum("qij,ckj->cqki", quarter, rel)  # [c, q, c', 2]
-    M = board.max_legs
-    k = min(scales.neighbours, M)
-    d = board.leg_pose[None, :, :2] - board.leg_pose[:, None, :2]  # [j, i, 2]
-    usable = orphan[None, :] & ~jnp.eye(M, dtype=bool)
-    _, nearest = jax.lax.top_k(jnp.where(usable, -jnp.sum(d**2, -1), -jnp.inf), k)  # [j, k]
-    d = jnp.take_along_axis(d, nearest[..., None], 1)  # [j, k, 2]
-    ok = jnp.take_along_axis(usable, nearest, 1)  # [j, k]
-    c, s = jnp.cos(board.leg_pose[:, 2]), jnp.sin(board.leg_pose[:, 2])
-    local = jnp.stack([c[:, None] * d[..., 0] + s[:, None] * d[..., 1],
-                       -s[:, None] * d[..., 0] + c[:, None] * d[..., 1]], -1)  # [j, k, 2] in j's frame
-    gap = jnp.sum((local[:, None, None, None] - targets[None, :, :, :, None]) ** 2, -1)  # [j, c, q, c', k]
-    not_self = jnp.arange(4)[None, :] != jnp.arange(4)[:, None]  # [c, c']
-    filled = jnp.any((gap < scales.corner_radius**2) & ok[:, None, None, None, :], -1) & not_self[None, :, None, :]
-    return jnp.where(orphan[:, None, None], scales.corner_boost * jnp.sum(filled, -1), -jnp.inf)
+    Returns the distinct ``A``s ``[U, 2, 2]`` (16 for a rectangle) and, per (c, q, c'),
+    the index of its ``A`` (-1 for c' = c): a static table, so that every orphan pair is
+    compared with 16 offsets instead of 48."""
+    half = CORNER_SIGNS / 2  # [c, 2]: corner c at (half[c, 0] * width, half[c, 1] * breadth)
+    quarter = np.round(np.stack([[[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+                                 for a in np.arange(4) * np.pi / 2])).astype(int)  # [q, 2, 2]
+    unique, index = [], np.full((4, 4, 4), -1)
+    for c in range(4):
+        for q in range(4):
+            for c2 in range(4):
+                if c2 == c:
+                    continue
+                a = (quarter[q] * (half[c2] - half[c])[None, :]).astype(int)  # R(q) diag(dx, dy)
+                key = a.tobytes()
+                keys = [u.tobytes() for u in unique]
+                if key not in keys:
+                    unique.append(a)
+                    keys.append(key)
+                index[c, q, c2] = keys.index(key)
+    return np.stack(unique), index
 
 
-def component_log_probs(board, orphan, table_size, scales):
-    """Normalised log-weights of the table proposal's components ``[M, 4, 4]``."""
-    log_w = table_component_log_weights(board, orphan, table_size, scales)
-    return log_w - jax.nn.logsumexp(log_w)
+_OFFSET_COEFFS, _OFFSET_INDEX = _corner_offset_table()
+# _OFFSET_USES[u, c * 4 + q]: how many other corners of component (c, q) sit at offset u.
+_OFFSET_USES = np.stack([np.sum(_OFFSET_INDEX == u, -1).reshape(-1) for u in range(len(_OFFSET_COEFFS))])
 
 
-def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
-                 table_candidates=None, log_p=None):
+class TableComponents(eqx.Module):
+    """The data-driven part of the table proposal: the orphans gathered into ``K`` slots
+    and the normalised log-probabilities of the components (orphan, corner c, quarter
+    turn q). ``usable`` is false with no orphan, or more than ``K`` (then tables are
+    proposed uniformly: a rule on the set of orphans, not their slots, so the proposal
+    stays label-free, which the set-valued birth/death acceptance relies on)."""
+
+    slots: Int[Array, " K"]
+    log_p: Float[Array, "K 4 4"]
+    usable: Bool[Array, ""]
+
+
+def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales) -> TableComponents:
+    """Hough-like weights: ``corner_boost`` per other corner of the resulting table that
+    an orphan already fills, found by comparing every orphan pair in the first one's
+    frame with the 16 distinct corner offsets."""
+    K = min(scales.max_partners, board.max_legs)
+    n_orphans = jnp.sum(orphan)
+    slots = jnp.nonzero(orphan, size=K, fill_value=0)[0].astype(jnp.int32)  # the orphans, in slot order
+    present = jnp.arange(K) < n_orphans
+    pose = board.leg_pose[slots]  # [K, 3]
+    # x and y kept as separate arrays: a trailing axis of 2 vectorises badly on CPUs.
+    dx, dy = pose[None, :, 0] - pose[:, None, 0], pose[None, :, 1] - pose[:, None, 1]  # [j, i]
+    c, s = jnp.cos(pose[:, 2])[:, None], jnp.sin(pose[:, 2])[:, None]
+    local_x, local_y = c * dx + s * dy, c * dy - s * dx  # in j's frame
+    offsets = jnp.einsum("uab,b->ua", jnp.asarray(_OFFSET_COEFFS, table_size.dtype), table_size[:2])  # [U, 2]
+    gap = (local_x[..., None] - offsets[:, 0]) ** 2 + (local_y[..., None] - offsets[:, 1]) ** 2  # [j, i, U]
+    usable = present[None, :] & present[:, None] & ~jnp.eye(K, dtype=bool)
+    hit = jnp.any((gap < scales.corner_radius**2) & usable[..., None], 1)  # [j, U]
+    filled = (hit.astype(table_size.dtype) @ jnp.asarray(_OFFSET_USES, table_size.dtype)).reshape(K, 4, 4)  # [j, c, q]
+    log_w = jnp.where(present[:, None, None], scales.corner_boost * filled, -jnp.inf)
+    log_p = log_w - jax.nn.logsumexp(jnp.where(jnp.any(present), log_w, 0.0))
+    return TableComponents(slots, log_p, (n_orphans > 0) & (n_orphans <= K))
+
+
+def sample_table(key, board: Board, components: TableComponents, table_size, scales: ProposalScales, domain,
+                 table_candidates=None):
     """Pose of a table proposed by an orphan leg at one of its corners, Q(pa(L) | L),
-    components weighted by the other corners they would fill, mixed with a uniform
-    pose (over the domain, or over the candidates)."""
+    components weighted as ``table_components`` says, mixed with a uniform pose (over
+    the domain, or over the candidates)."""
     k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
-    log_p = (component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p).reshape(-1)
-    flat = jax.random.categorical(k_pick, jnp.where(jnp.any(orphan), log_p, 0.0))
-    j, cq = flat // 16, jnp.stack([(flat // 4) % 4, flat % 4])
+    flat = categorical(k_pick, jnp.where(components.usable, components.log_p.reshape(-1), 0.0))
+    j, cq = components.slots[flat // 16], jnp.stack([(flat // 4) % 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
-    use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~jnp.any(orphan)
+    use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~components.usable
     if table_candidates is not None:
         uniform = table_candidates[jax.random.randint(k_uniform, (), 0, table_candidates.shape[0])]
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
@@ -209,28 +253,29 @@ def sample_table(key, board: Board, orphan: Bool[Array, " M"], table_size, scale
     return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), jnp.concatenate([centre, theta[None]]))
 
 
-def log_q_table(pose, board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales, domain,
-                table_candidates=None, log_p=None):
-    """Log density of ``sample_table`` at ``pose``: the weighted mixture over (leg,
+def log_q_table(pose, board: Board, components: TableComponents, table_size, scales: ProposalScales, domain,
+                table_candidates=None):
+    """Log density of ``sample_table`` at ``pose``: the weighted mixture over (orphan,
     corner, quarter) and the uniform component."""
-    weight = jnp.where(jnp.any(orphan), scales.uniform_weight, 1.0)
-    log_p = component_log_probs(board, orphan, table_size, scales) if log_p is None else log_p  # [M, 4, 4]
-    means = table_means(board.leg_pose, table_size)  # [M, 4, 4, 3]
+    weight = jnp.where(components.usable, scales.uniform_weight, 1.0)
+    legs = board.leg_pose[components.slots]  # [K, 3]
     if table_candidates is not None:
+        means = table_means(legs, table_size)  # [K, 4, 4, 3]
         is_candidate = _matches(pose, table_candidates).any()
         hit = _nearest(means, table_candidates) == _nearest(pose, table_candidates)
-        data = jnp.where(is_candidate & jnp.any(orphan), jnp.sum(jnp.where(hit, jnp.exp(log_p), 0.0)), 0.0)
+        data = jnp.where(is_candidate & components.usable, jnp.sum(jnp.where(hit, jnp.exp(components.log_p), 0.0)), 0.0)
         uniform = jnp.where(is_candidate, 1.0 / table_candidates.shape[0], 0.0)
         return jnp.log((1 - weight) * data + weight * uniform)
-    d_theta = wrap_angle(pose[2] - means[..., 2])
+    quarter = jnp.arange(4) * (jnp.pi / 2)
+    d_theta = wrap_angle(pose[2] - legs[:, None, 2] - quarter)  # [K, q]
     log_theta = _log_normal(d_theta, 0.0, scales.table_theta)
     offset = CORNER_SIGNS * table_size[:2] / 2  # [c, 2]
     rotated = rotation(pose[2]) @ offset.T  # [2, c]
-    centre_mean = board.leg_pose[:, None, :2] - rotated.T[None]  # [M, c, 2]
-    log_xy = jnp.sum(_log_normal(pose[:2], centre_mean, scales.table_xy), -1)  # [M, c]
-    log_data = jax.nn.logsumexp(log_p + log_theta + log_xy[:, :, None])
+    log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
+              + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
+    log_data = jax.nn.logsumexp(components.log_p + log_theta[:, None, :] + log_xy[:, :, None])
     mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + _log_uniform(pose, domain))
-    return jnp.where(jnp.any(orphan), mixed, _log_uniform(pose, domain))
+    return jnp.where(components.usable, mixed, _log_uniform(pose, domain))
 
 
 # ------------------------------------------------------------------ random walks

@@ -2,8 +2,11 @@
 
 One compiled call per run: ``lax.scan`` over steps, ``vmap`` over chains (and rungs).
 The move type of a step is drawn from a key shared by all chains, so ``lax.switch``
-runs one kernel for the whole batch instead of every branch under ``vmap``; each
-kernel is valid alone, so the random mixture keeps the target.
+runs one kernel for the whole batch instead of every branch under ``vmap``. Each
+kernel keeps the target alone, so the chains' states stay exact given the shared
+sequence of move types. The direction of a birth/death pair is drawn per chain: a
+shared one would not (a birth alone does not keep the target), so both sides of a
+pair are computed under ``vmap``.
 """
 
 from __future__ import annotations

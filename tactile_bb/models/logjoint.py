@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from tactile_bb.geometry import rect_corners, rects_overlap, rects_overlap_trig, square_perimeter_distance, wrap_angle
+from tactile_bb.geometry import rect_corners, rects_overlap, rects_overlap_trig, square_perimeter_distances, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, TableRow, leg_row, table_row, validate_board, validate_shapelets
 from tactile_bb.parallel import shard_batch
 from tactile_bb.params import ModelParams
@@ -43,10 +43,11 @@ def delta_table_leg(params: ModelParams, table: TableRow, leg: LegRow) -> Float[
 
 
 def delta_leg_shapelet(
-    params: ModelParams, leg: LegRow, xy: Float[Array, "2"], theta: Float[Array, ""], texture: Float[Array, ""]
-) -> Float[Array, ""]:
-    """Delta_LS of eq. 12: perimeter distance, nearest-side normal angle, texture."""
-    r, side = square_perimeter_distance(xy, leg.pose, leg.width)
+    params: ModelParams, leg: LegRow, xy: Float[Array, "*n 2"], theta: Float[Array, "*n"], texture: Float[Array, "*n"]
+) -> Float[Array, "*n"]:
+    """Delta_LS of eq. 12 for one or many shapelets: perimeter distance, nearest-side
+    normal angle, texture."""
+    r, side = square_perimeter_distances(xy[..., 0], xy[..., 1], leg.pose, leg.width)
     angle_error = wrap_angle(theta - leg.pose[2] - side * _QUARTER)
     return (r / params.sigma_r) ** 2 + (angle_error / params.sigma_theta) ** 2 + ((leg.texture - texture) / params.sigma_tau) ** 2
 
@@ -62,9 +63,7 @@ def leg_log_prior(params: ModelParams, board: Board, leg: LegRow) -> Float[Array
 
 def leg_shapelet_log_terms(params: ModelParams, shapelets: Shapelets, leg: LegRow) -> Float[Array, " S"]:
     """``log(alpha_S) - Delta_LS`` for every shapelet; -inf where the leg is inactive."""
-    delta = jax.vmap(lambda xy, th, tau: delta_leg_shapelet(params, leg, xy, th, tau))(
-        shapelets.xy, shapelets.theta, shapelets.texture
-    )
+    delta = delta_leg_shapelet(params, leg, shapelets.xy, shapelets.theta, shapelets.texture)
     return jnp.where(leg.active, jnp.log(params.alpha_S) - delta, -jnp.inf)
 
 
@@ -256,6 +255,23 @@ def delta_leg(
     return d_prior + d_overlap + d_tables + d_shapelets, new_sums
 
 
+def _child_log_priors(params: ModelParams, board: Board, table: TableRow, k, parent, corner) -> Float[Array, " M"]:
+    """``log p(L | pa(L))`` of every leg whose parent is slot ``k`` (holding ``table``) or
+    none: `leg_log_prior` over the board's columns, the table's corners computed once."""
+    corners = rect_corners(table.pose, table.size[0], table.size[1])  # [4, 2]
+    index = jnp.clip(corner, 0, 3)
+    x, y, heading = board.leg_pose[:, 0], board.leg_pose[:, 1], board.leg_pose[:, 2]
+    delta = (
+        ((corners[index, 0] - x) ** 2 + (corners[index, 1] - y) ** 2) / params.sigma_p**2
+        + (wrap_angle(table.pose[2] - heading, _QUARTER) / params.sigma_theta) ** 2
+        + ((table.size[2] - board.leg_width) / params.sigma_w) ** 2
+        + ((table.texture - board.leg_texture) / params.sigma_tau) ** 2
+    )
+    has_parent = (parent == k) & table.active
+    log_cause = jnp.log(params.alpha) - delta
+    return jnp.where(has_parent, jnp.logaddexp(jnp.log(params.c_L), log_cause), jnp.log(params.c_L))
+
+
 def delta_table(
     params: ModelParams,
     board: Board,
@@ -271,19 +287,11 @@ def delta_table(
     poses and shapelets are untouched, so the cost is O(K + M).
     """
     old = table_row(board, k)
-    new_board = eqx.tree_at(
-        lambda b: (b.table_pose, b.table_size, b.table_texture, b.table_active, b.leg_parent, b.leg_corner),
-        board,
-        (board.table_pose.at[k].set(new.pose), board.table_size.at[k].set(new.size),
-         board.table_texture.at[k].set(new.texture), board.table_active.at[k].set(new.active),
-         new_leg_parent, new_leg_corner),
-    )
-    d_self = table_log_terms(params, new, corner_counts(new_board, k)) - table_log_terms(params, old, corner_counts(board, k))
+    new_counts = jnp.sum(jnp.where((board.leg_active & (new_leg_parent == k))[:, None],
+                                   jax.nn.one_hot(jnp.clip(new_leg_corner, 0, 3), 4, dtype=jnp.int32), 0), 0)
+    d_self = table_log_terms(params, new, new_counts) - table_log_terms(params, old, corner_counts(board, k))
     d_overlap = (table_overlap_count(board, new, k) - table_overlap_count(board, old, k)) * jnp.log(params.eps_o)
     touched = board.leg_active & ((board.leg_parent == k) | (new_leg_parent == k))
-
-    def leg_change(j):
-        return leg_log_prior(params, new_board, leg_row(new_board, j)) - leg_log_prior(params, board, leg_row(board, j))
-
-    d_legs = jnp.sum(jnp.where(touched, jax.vmap(leg_change)(jnp.arange(board.max_legs)), 0.0))
+    d_legs = jnp.sum(jnp.where(touched, _child_log_priors(params, board, new, k, new_leg_parent, new_leg_corner)
+                               - _child_log_priors(params, board, old, k, board.leg_parent, board.leg_corner), 0.0))
     return d_self + d_overlap + d_legs

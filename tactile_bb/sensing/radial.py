@@ -42,12 +42,19 @@ def fit_linear(features: Float[Array, "*batch N F"], target: Float[Array, "*batc
         weight = jnp.ones(target.shape, features.dtype)
 
     def one(x, y, w):
+        # Columns and target scaled to unit weighted RMS: features in rad and in s differ
+        # by orders of magnitude, and in float32 an ill-conditioned design leaves the
+        # iterates wandering at rounding level instead of meeting the tolerance.
+        rms = lambda v: jnp.sqrt(jnp.sum(w[:, None] * v**2, 0) / jnp.maximum(jnp.sum(w), 1.0))
+        x_scale = jnp.where(rms(x) > 0, rms(x), 1.0)
+        y_scale = jnp.where(rms(y[:, None])[0] > 0, rms(y[:, None])[0], 1.0)
         # Linear, so exact after one step; the tolerance only has to stop it at float32 rounding.
         solver = optx.GaussNewton(rtol=1e-4, atol=1e-6)
-        sol = optx.least_squares(_residuals, solver, jnp.zeros(x.shape[-1], x.dtype), args=(x, y, w),
-                                 throw=False, max_steps=16)
-        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return sol.value, ok
+        sol = optx.least_squares(_residuals, solver, jnp.zeros(x.shape[-1], x.dtype),
+                                 args=(x / x_scale, y / y_scale, w), throw=False, max_steps=16)
+        coef = sol.value * y_scale / x_scale
+        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(coef))
+        return coef, ok
 
     fn = one
     for _ in range(target.ndim - 1):

@@ -18,6 +18,7 @@ from tactile_bb.sim.whisker import WALL, Obstacle, WhiskerSpec, whisker_model
 Backend = Literal["c", "mjx"]
 ADC_BITS = 16
 FULL_SCALE_RAD = 0.1  # the sensor's range of base deflection, +-
+SENSED_JOINTS = ("hinge0_z", "hinge0_y")  # the base hinge's two axes: horizontal, vertical
 
 
 def _check_poses(obstacle_pos, obstacle_quat, spec: WhiskerSpec):
@@ -50,9 +51,20 @@ def rollout_c(spec: WhiskerSpec, obstacle_pos, obstacle_quat, obstacle: Obstacle
     mujoco.mj_getState(model, datas[0], state0, spec_bits)
     control_bits = mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
     control = np.concatenate([obstacle_pos, obstacle_quat], -1)
-    _, sensordata = rollout.rollout(model, datas, np.tile(state0, (runs, 1)), control, control_spec=control_bits)
-    # Row t of the rollout is the state after step t; a sample is read after its last substep.
-    return sensordata[:, spec.substeps - 1::spec.substeps, :2]
+    state, _ = rollout.rollout(model, datas, np.tile(state0, (runs, 1)), control, control_spec=control_bits)
+    # Row t of ``state`` is the state after step t, read from its qpos: the rollout's
+    # sensordata row t was computed at the start of step t, one step behind (and MJX).
+    qpos = state[..., mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME):][..., _sensed_qpos(model)]
+    # A sample is read after its last substep.
+    return qpos[:, spec.substeps - 1::spec.substeps]
+
+
+def _sensed_qpos(model) -> np.ndarray:
+    """qpos addresses of the joints the base sensor reads (horizontal, vertical)."""
+    import mujoco
+
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in SENSED_JOINTS]
+    return model.jnt_qposadr[ids]
 
 
 def mjx_rollout_fn(spec: WhiskerSpec, obstacle: Obstacle = WALL, impl: str | None = None):
@@ -66,7 +78,7 @@ def mjx_rollout_fn(spec: WhiskerSpec, obstacle: Obstacle = WALL, impl: str | Non
     model = whisker_model(spec, obstacle)
     mx = mjx.put_model(model, impl=impl) if impl else mjx.put_model(model)
     data0 = mjx.make_data(mx)
-    hinge_h, hinge_v = 0, 1  # qpos of hinge0_z and hinge0_y, what the base sensor reads
+    hinge_h, hinge_v = (int(i) for i in _sensed_qpos(model))
 
     def one_run(pos, quat):
         def sample(data, inputs):
