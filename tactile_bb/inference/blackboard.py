@@ -194,14 +194,32 @@ def _accept(key, log_ratio_q, delta, beta, valid, config: SamplerConfig):
     return valid & jnp.isfinite(delta) & (log_u < log_alpha)
 
 
-def _commit(state: ChainState, accept, new_board, new_sums, new_links, delta) -> ChainState:
-    board = jax.tree.map(lambda a, b: jnp.where(accept, a, b), new_board, state.board)
+def _select(accept, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
+
+
+def _commit(state: ChainState, accept, board, new_sums, new_links, delta) -> ChainState:
+    """``board`` is the board after the move's verdict (written row by row, so that a
+    step does not copy every slot of every chain)."""
     sums = jnp.where(accept, new_sums, state.cause_sums)
     links = jnp.where(accept, new_links, state.leg_linked)
     lj = state.log_joint + jnp.where(accept, delta, 0.0)
-    better = lj > state.map_log_joint
-    map_board = jax.tree.map(lambda a, b: jnp.where(better, a, b), board, state.map_board)
-    return ChainState(board, sums, links, lj, map_board, jnp.maximum(lj, state.map_log_joint))
+    return ChainState(board, sums, links, lj, state.map_board, state.map_log_joint)
+
+
+def track_map(states: ChainState) -> ChainState:
+    """Record each chain's board as its MAP where its log-joint beats the MAP's, for a
+    batch of chains of any shape. The boards are copied only on steps where some chain
+    improved (a step's kernel leaves the MAP alone)."""
+    better = states.log_joint > states.map_log_joint
+
+    def record():
+        pick = lambda a, b: jnp.where(better.reshape(better.shape + (1,) * (a.ndim - better.ndim)), a, b)
+        return jax.tree.map(pick, states.board, states.map_board)
+
+    map_board = jax.lax.cond(jnp.any(better), record, lambda: states.map_board)
+    return eqx.tree_at(lambda s: (s.map_board, s.map_log_joint), states,
+                       (map_board, jnp.maximum(states.log_joint, states.map_log_joint)))
 
 
 def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q, valid, move, overflow=False):
@@ -214,7 +232,8 @@ def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q
         valid = valid & _leg_placed(config, new_board, links, j)
         valid = valid & _table_supported(new_board, links, old_parent) & _table_supported(new_board, links, new_row.parent)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
-    state = _commit(state, accept, new_board, sums, links, delta)
+    board = set_leg(state.board, j, _select(accept, new_row, leg_row(state.board, j)))
+    state = _commit(state, accept, board, sums, links, delta)
     return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
 
 
@@ -232,7 +251,10 @@ def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent,
         placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
-    state = _commit(state, accept, new_board, state.cause_sums, state.leg_linked, delta)
+    board = set_table(state.board, k, _select(accept, new_row, table_row(state.board, k)))
+    board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board,
+                        (jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner)))
+    state = _commit(state, accept, board, state.cause_sums, state.leg_linked, delta)
     return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
 
 

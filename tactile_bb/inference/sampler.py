@@ -89,7 +89,8 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
             fn = jax.vmap(fn)
         return lambda: fn(keys, states, betas)
 
-    return jax.lax.switch(move, [batched(kernel) for kernel in bb.KERNELS])
+    states, info = jax.lax.switch(move, [batched(kernel) for kernel in bb.KERNELS])
+    return bb.track_map(states), info
 
 
 def _maintain(t, states, problem, config, chain_axes):
