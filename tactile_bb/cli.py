@@ -36,8 +36,17 @@ def cmd_map(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
     num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
-    print(f"mapping {num_poses} poses ({noise.name} noise, seed {args.seed}); the first run compiles ...", flush=True)
-    result = run_mapping(arena, noise, args.seed, settings, progress=True)
+    sensor = None
+    if args.sensor == "physics":
+        from tactile_bb.physical_sensor import PhysicalSensorSettings, calibrate
+
+        print("calibrating the physical sensor (whisker physics, radial and wall datasets) ...", flush=True)
+        sensor = calibrate(args.seed, PhysicalSensorSettings.fast() if args.fast else PhysicalSensorSettings())
+        print(f"radial se {sensor.radial_se_mm:.2f} mm, orientation se {sensor.orientation_se_deg:.1f} deg: "
+              f"sigma_r {sensor.sigma_r:.3f} dm, sigma_theta {sensor.sigma_theta:.3f} rad", flush=True)
+    label = f"{noise.name} noise" if sensor is None else "physical sensor"
+    print(f"mapping {num_poses} poses ({label}, seed {args.seed}); the first run compiles ...", flush=True)
+    result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
     write_json_atomic(out / "map.json", {"tables": result.map_tables()})
     write_json_atomic(out / "metrics.json", result.metrics)
     montage(result, out / "map.png")
@@ -126,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", default="realistic", help="noiseless | realistic | noisy | 'sigma_r,sigma_theta'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--acceptance", choices=("rjmcmc", "paper"), default="rjmcmc")
+    p.add_argument("--sensor", choices=("geometric", "physics"), default="geometric",
+                   help="reports from the geometric contact model with --noise, or from simulated whisker strain "
+                        "through the calibrated classifiers (--noise ignored)")
     p.add_argument("--fast", action="store_true", help="fewer chains and steps")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_map)

@@ -22,8 +22,10 @@ import optimistix as optx
 from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
 from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, log_joint
 from tactile_bb.params import ModelParams
+from tactile_bb.physical_sensor import PhysicalSensor, physical_reports
 from tactile_bb.sim.arena import Arena, pose_grid
-from tactile_bb.sim.contacts import NoiseModel, Robot, noise_preset, noisy_shapelets, queue_indices, whisker_contacts
+from tactile_bb.sim.contacts import (NoiseModel, Robot, noise_preset, noisy_shapelets, queue_indices, report_shapelets,
+                                     whisker_contacts)
 
 
 @dataclass(frozen=True)
@@ -97,12 +99,20 @@ class MappingResult:
         return out
 
 
-def simulate_shapelets(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot()):
-    """Contacts at every pose and the shapelet queue each pose sees."""
+def simulate_shapelets(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot(),
+                       sensor: PhysicalSensor | None = None):
+    """Contacts at every pose and the shapelet queue each pose sees. Reports carry
+    ``noise``, or with a ``sensor`` come from simulated strain through its classifiers."""
     legs = jnp.asarray(arena.leg_poses())
     walls = jnp.asarray(np.asarray(arena.walls, float))
     contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs, arena.leg_width, walls)
-    xy, theta = noisy_shapelets(key, contacts, noise.sigma_r, noise.sigma_theta)
+    if sensor is None:
+        xy, theta = noisy_shapelets(key, contacts, noise.sigma_r, noise.sigma_theta)
+    else:
+        rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
+        radial, theta = physical_reports(rng, sensor, contacts.touched, contacts.radial, contacts.normal,
+                                         contacts.direction, robot.whisker_angles)
+        xy, theta = report_shapelets(contacts, radial, theta)
     touched = np.asarray(contacts.touched)
     idx, mask = queue_indices(touched, QUEUE_LENGTH)
     flat = lambda a: np.asarray(a).reshape((-1,) + np.asarray(a).shape[2:])
@@ -129,21 +139,27 @@ _polish_jit = jax.jit(polish_tables)
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
-                params: ModelParams | None = None, progress: bool = False) -> MappingResult:
+                params: ModelParams | None = None, progress: bool = False,
+                sensor: PhysicalSensor | None = None) -> MappingResult:
     """Run the paper's mapping experiment on ``arena`` and score it (``progress``
-    shows a bar over the stages: contacts, inference, polish, scoring)."""
+    shows a bar over the stages: contacts, inference, polish, scoring).
+
+    With a calibrated physical ``sensor`` the reports come from simulated strain (the
+    ``noise`` argument is then ignored) and, unless ``params`` is given, the model's
+    sigma_r and sigma_theta are the sensor's calibrated spreads."""
     from tqdm import tqdm
 
     bar = tqdm(total=4, desc="map", disable=not progress, bar_format="{desc}: {n}/{total} {postfix} [{elapsed}]")
-    noise = noise_preset(noise)
+    noise = noise_preset(noise) if sensor is None else NoiseModel(sensor.sigma_r, sensor.sigma_theta, name="physics")
+    sigmas = {} if sensor is None else dict(sigma_r=sensor.sigma_r, sigma_theta=sensor.sigma_theta)
     params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
-                               leg_width=arena.leg_width) if params is None else params
+                               leg_width=arena.leg_width, **sigmas) if params is None else params
     start = time.perf_counter()
     key = jax.random.key(seed)
     k_sense, k_infer = jax.random.split(key)
     poses = pose_grid(arena, *settings.grid)
     bar.set_postfix_str("contacts")
-    xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise)
+    xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise, sensor=sensor)
     bar.update()
     bar.set_postfix_str(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
     dtype = jnp.zeros(()).dtype
@@ -173,6 +189,7 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     from tactile_bb.scoring import score_mapping
 
     out.metrics = score_mapping(out, params)
+    out.metrics["sensor"] = "geometric" if sensor is None else dict(kind="physics", **sensor.summary())
     bar.update()
     bar.close()
     return out

@@ -16,7 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from tactile_bb.geometry import wrap_angle
 
@@ -143,9 +143,15 @@ def noisy_shapelets(key: PRNGKeyArray, contacts: Contacts, sigma_r, sigma_theta)
     (perfect odometry). Returns ``(xy [P, W, 2], theta [P, W])``."""
     k_r, k_t = jax.random.split(key)
     radial = contacts.radial + sigma_r * jax.random.normal(k_r, contacts.radial.shape)
-    theta = wrap_angle(contacts.normal + sigma_theta * jax.random.normal(k_t, contacts.normal.shape))
+    theta = contacts.normal + sigma_theta * jax.random.normal(k_t, contacts.normal.shape)
+    return report_shapelets(contacts, radial, theta)
+
+
+def report_shapelets(contacts: Contacts, radial: Float[ArrayLike, "P W"], normal: Float[ArrayLike, "P W"]):
+    """Allocentric shapelets of reported radial distances (dm) and surface normals (rad),
+    placed along each whisker from its base (perfect odometry)."""
     u = jnp.stack([jnp.cos(contacts.direction), jnp.sin(contacts.direction)], -1)
-    return contacts.base + radial[..., None] * u, theta
+    return contacts.base + jnp.asarray(radial, u.dtype)[..., None] * u, wrap_angle(jnp.asarray(normal, u.dtype))
 
 
 def queue_indices(touched: np.ndarray, length: int = 7) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,174 @@
+"""Closing the loop: contact reports from simulated strain instead of the geometric model.
+
+For every whisker contact the geometric model finds, the whisker physics (C engine)
+simulates the strain that contact produces and the classifiers turn it back into a
+report, as on the robot:
+
+- radial distance: the touching whisker's rotation against a post at the contact's
+  arc length, at a random turning speed, read through the sensor (noise, 16-bit) and
+  our multi-feature estimator, calibrated per whisker on a radial dataset of the same
+  robot over the whole free length;
+- surface orientation: the robot whisking against a wall at the contact surface's
+  angle to its heading (the paper's orientation scenario; angles binned to
+  ``angle_bin_deg`` for the physics, fresh sensor noise per contact), classified by
+  templates built from an orientation dataset.
+
+The calibration's cross-validated errors are the sigma_r and sigma_theta handed to
+the mapping model. Lengths: m in the physics, mm in the classifiers, dm in mapping.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tactile_bb.sensing.orientation import classify_interpolated, leave_one_run_out, prepare_windows, template_errors
+from tactile_bb.sensing.radial import (contact_features, cross_validated_errors, fit_linear, ours_design,
+                                       preprocess_counts, standard_error)
+from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, body_whisk_runs, sweep_runs
+from tactile_bb.sim.datasets import orientation_dataset, radial_dataset, wall_pose
+from tactile_bb.sim.physics import FULL_SCALE_RAD, read_sensor
+from tactile_bb.sim.whisker import WALL, WhiskerSpec
+
+RATE_RANGE = (math.pi / 12, math.pi / 4)  # rad/s, the radial dataset's turning speeds
+ANGLE_RANGE = (20.0, 160.0)  # degrees: the wall angles the orientation templates cover
+
+
+@dataclass(frozen=True)
+class PhysicalSensorSettings:
+    """How the physical sensor is calibrated and run."""
+
+    radial_step_mm: float = 10.0  # calibration contacts every this many mm from the tip ...
+    radial_span_mm: float = 130.0  # ... over this much of the 140 mm free whisker
+    radial_repeats: int = 3
+    orientation_step_deg: float = 10.0  # template angles, 20 ... 160
+    orientation_repeats: int = 4
+    angle_bin_deg: float = 2.0  # resolution of the wall angles simulated for contacts
+    noise_counts: float = 3.0
+    behaviour: BodyWhisk = BodyWhisk()
+
+    def __post_init__(self):
+        for name in ("radial_step_mm", "radial_span_mm", "orientation_step_deg", "angle_bin_deg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PhysicalSensorSettings.{name} must be positive, got {getattr(self, name)}")
+        for name in ("radial_repeats", "orientation_repeats"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"PhysicalSensorSettings.{name} must be >= 2 (cross-validation), got {getattr(self, name)}")
+
+    @classmethod
+    def fast(cls) -> "PhysicalSensorSettings":
+        """A coarse calibration for tests and notebooks."""
+        return cls(radial_step_mm=26.0, radial_repeats=2, orientation_step_deg=35.0, orientation_repeats=2,
+                   angle_bin_deg=10.0, behaviour=BodyWhisk(turn_away_time=0.6))
+
+
+@dataclass(frozen=True)
+class PhysicalSensor:
+    """A calibrated sensor: per-whisker radial coefficients ``[W, F]`` (mm from the
+    tip), orientation templates ``[A, L, 2W]`` at ``angles_deg``, and the calibration's
+    cross-validated errors."""
+
+    spec: WhiskerSpec
+    robot: PhysicalRobot
+    settings: PhysicalSensorSettings
+    radial_coef: np.ndarray
+    templates: np.ndarray
+    angles_deg: np.ndarray
+    radial_se_mm: float
+    orientation_se_deg: float
+
+    @property
+    def sigma_r(self) -> float:
+        """Radial report spread for the mapping model (dm)."""
+        return self.radial_se_mm / 100.0
+
+    @property
+    def sigma_theta(self) -> float:
+        """Orientation report spread for the mapping model (rad)."""
+        return math.radians(self.orientation_se_deg)
+
+    def summary(self) -> dict:
+        return dict(radial_se_mm=self.radial_se_mm, orientation_se_deg=self.orientation_se_deg,
+                    sigma_r_dm=self.sigma_r, sigma_theta_rad=self.sigma_theta, whiskers=self.robot.num_whiskers,
+                    template_angles_deg=self.angles_deg.tolist())
+
+
+def _radial_design(counts, spec: WhiskerSpec) -> np.ndarray:
+    deflection = preprocess_counts(counts, FULL_SCALE_RAD, spec.sample_rate)
+    features = jax.vmap(lambda d: contact_features(d, spec.sample_rate))(deflection)
+    return np.asarray(ours_design(features))
+
+
+def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSettings(),
+              robot: PhysicalRobot = PhysicalRobot.six_whiskers(), spec: WhiskerSpec = WhiskerSpec()) -> PhysicalSensor:
+    """Simulate the calibration datasets on ``robot`` and fit both classifiers."""
+    distances = tuple(np.arange(0.0, settings.radial_span_mm + 1e-9, settings.radial_step_mm))
+    radial = radial_dataset(seed, spec, robot, distances, settings.radial_repeats, noise_counts=settings.noise_counts,
+                            rate_range=RATE_RANGE)
+    design, target, whisker = _radial_design(radial["counts"], spec), radial["distance_from_tip_mm"], radial["whisker"]
+    errors = cross_validated_errors(design, target, whisker, num_folds=settings.radial_repeats, seed=seed)
+    groups = np.arange(robot.num_whiskers)
+    weight = (whisker[None, :] == groups[:, None]).astype(design.dtype)
+    fit = fit_linear(np.broadcast_to(design, weight.shape + design.shape[-1:]), np.broadcast_to(target, weight.shape),
+                     weight)
+    if not bool(np.all(fit.ok)):
+        raise ValueError("the radial calibration fit failed")
+    angles = tuple(np.arange(ANGLE_RANGE[0], ANGLE_RANGE[1] + 1e-9, settings.orientation_step_deg))
+    walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats,
+                                noise_counts=settings.noise_counts, behaviour=settings.behaviour)
+    windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
+    angle_errors = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["ours"]
+    templates = np.stack([windows[walls["angle_deg"] == a].mean(0) for a in angles])
+    return PhysicalSensor(spec, robot, settings, np.asarray(fit.coef), templates, np.asarray(angles),
+                          standard_error(errors), float(np.sqrt(np.mean(np.square(angle_errors)))))
+
+
+def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, radial, normal, direction,
+                     whisker_angles) -> tuple[np.ndarray, np.ndarray]:
+    """Reports of the contacts ``touched [P, W]`` (geometric truth: ``radial`` in dm from
+    the base, outward ``normal`` and whisker ``direction`` in rad, world frame; the
+    mapping robot's ``whisker_angles [W]``) through physics and the classifiers.
+
+    Returns the reported radial distance (dm) and surface normal (rad), ``[P, W]``;
+    untouched entries are copied from the inputs."""
+    touched, radial, normal, direction = (np.asarray(a) for a in (touched, radial, normal, direction))
+    if len(whisker_angles) != sensor.robot.num_whiskers:
+        raise ValueError(f"whisker_angles: the sensor was calibrated for {sensor.robot.num_whiskers} whiskers, "
+                         f"got {len(whisker_angles)}")
+    spec = sensor.spec
+    free_mm = 1e3 * (spec.total_length - spec.follicle_length)
+    radial_out, normal_out = radial.astype(float).copy(), normal.astype(float).copy()
+    # Radial: each whisker's contacts swept against a post at their arc length.
+    for w in range(touched.shape[1]):
+        rows = np.flatnonzero(touched[:, w])
+        if rows.size == 0:
+            continue
+        arc = np.clip(spec.follicle_length + 0.1 * radial[rows, w], spec.follicle_length + 1e-3, spec.total_length - 1e-3)
+        rates = rng.uniform(*RATE_RANGE, size=rows.size)
+        one = PhysicalRobot(sensor.robot.radius, (sensor.robot.mount_angles[w],), sensor.robot.pitch)
+        rec = sweep_runs(spec, one, 0, arc, rates, rng=rng, noise_counts=sensor.settings.noise_counts)
+        from_tip = _radial_design(rec.counts[:, 0], spec) @ sensor.radial_coef[w]
+        radial_out[rows, w] = np.clip(free_mm - from_tip, 0.0, free_mm) / 100.0
+    # Orientation: the wall angle to the robot's heading, simulated once per bin.
+    pose_idx, w_idx = np.nonzero(touched)
+    if pose_idx.size:
+        heading = direction[pose_idx, w_idx] - np.asarray(whisker_angles)[w_idx]
+        angle = np.degrees(np.angle(np.exp(1j * (normal[pose_idx, w_idx] - np.pi / 2 - heading))))
+        angle = np.clip(angle, *ANGLE_RANGE)
+        bins = np.round(angle / sensor.settings.angle_bin_deg) * sensor.settings.angle_bin_deg
+        unique, which = np.unique(np.clip(bins, *ANGLE_RANGE), return_inverse=True)
+        reach = sensor.robot.radius + spec.total_length * math.cos(sensor.robot.pitch)
+        obstacles = np.array([wall_pose(math.radians(a), reach + 0.03) for a in unique])
+        speeds = rng.uniform(0.08, 0.12, size=len(unique))
+        rec = body_whisk_runs(spec, sensor.robot, sensor.settings.behaviour, np.zeros((len(unique), 3)), obstacles,
+                              speeds, WALL, "c", rng, sensor.settings.noise_counts)
+        counts = read_sensor(rng, rec.deflection[which], noise_counts=sensor.settings.noise_counts)
+        windows = prepare_windows(counts, rec.onset[which], FULL_SCALE_RAD, spec.sample_rate)
+        errors = template_errors(windows, jnp.asarray(sensor.templates))
+        estimate = classify_interpolated(np.asarray(errors), sensor.angles_deg)
+        normal_out[pose_idx, w_idx] = np.angle(np.exp(1j * (heading + np.radians(estimate) + np.pi / 2)))
+    return radial_out, normal_out
