@@ -187,7 +187,7 @@ def bench_physics(quick):
 BENCHES = {
     "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
     "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192]
-                                           + ([65536, 262144] if jax.devices()[0].platform != "cpu" else []), quick),
+                                           + ([65536] if jax.devices()[0].platform != "cpu" else []), quick),
     "map": bench_map,
     "physics": bench_physics,
 }

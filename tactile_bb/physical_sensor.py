@@ -13,8 +13,9 @@ report, as on the robot:
   ``angle_bin_deg`` for the physics, fresh sensor noise per contact), classified by
   templates built from an orientation dataset.
 
-The calibration's cross-validated errors are the sigma_r and sigma_theta handed to
-the mapping model. Lengths: m in the physics, mm in the classifiers, dm in mapping.
+The calibration's held-out errors (cross-validated radial errors; orientation
+errors of left-out runs and of walls half-way between the template angles) are the
+sigma_r and sigma_theta handed to the mapping model. Lengths: m in the physics, mm in the classifiers, dm in mapping.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tactile_bb.sensing.orientation import classify_interpolated, leave_one_run_out, prepare_windows, template_errors
+from tactile_bb.sensing.orientation import classify_interpolated, leave_one_run_out, prepare_windows
 from tactile_bb.sensing.radial import (contact_features, cross_validated_errors, fit_linear, ours_design,
                                        preprocess_counts, standard_error)
 from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, body_whisk_runs, sweep_runs
@@ -70,7 +71,7 @@ class PhysicalSensorSettings:
 class PhysicalSensor:
     """A calibrated sensor: per-whisker radial coefficients ``[W, F]`` (mm from the
     tip), orientation templates ``[A, L, 2W]`` at ``angles_deg``, and the calibration's
-    cross-validated errors."""
+    held-out errors (RMS)."""
 
     spec: WhiskerSpec
     robot: PhysicalRobot
@@ -121,8 +122,15 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
     walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats,
                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
-    angle_errors = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["ours"]
+    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["ours"]
     templates = np.stack([windows[walls["angle_deg"] == a].mean(0) for a in angles])
+    # Contacts meet walls at any angle: validate half-way between the templates too.
+    between = tuple(np.asarray(angles[:-1]) + settings.orientation_step_deg / 2)
+    checks = orientation_dataset(seed + 2, spec, robot, between, 1, noise_counts=settings.noise_counts,
+                                 behaviour=settings.behaviour)
+    check_windows = prepare_windows(checks["counts"], checks["onset"], FULL_SCALE_RAD, spec.sample_rate)
+    off_grid = classify_interpolated(check_windows, jnp.asarray(templates), np.asarray(angles)) - checks["angle_deg"]
+    angle_errors = np.concatenate([on_grid, off_grid])
     return PhysicalSensor(spec, robot, settings, np.asarray(fit.coef), templates, np.asarray(angles),
                           standard_error(errors), float(np.sqrt(np.mean(np.square(angle_errors)))))
 
@@ -168,7 +176,6 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
                               speeds, WALL, "c", rng, sensor.settings.noise_counts)
         counts = read_sensor(rng, rec.deflection[which], noise_counts=sensor.settings.noise_counts)
         windows = prepare_windows(counts, rec.onset[which], FULL_SCALE_RAD, spec.sample_rate)
-        errors = template_errors(windows, jnp.asarray(sensor.templates))
-        estimate = classify_interpolated(np.asarray(errors), sensor.angles_deg)
+        estimate = classify_interpolated(windows, jnp.asarray(sensor.templates), sensor.angles_deg)
         normal_out[pose_idx, w_idx] = np.angle(np.exp(1j * (heading + np.radians(estimate) + np.pi / 2)))
     return radial_out, normal_out

@@ -83,7 +83,7 @@ def test_interpolation_is_exact_for_signals_linear_in_the_angle():
     windows = jnp.asarray(truth[:, None, None] * direction[None])
     errors = template_errors(windows, templates)
     np.testing.assert_array_equal(classify_paper(errors, angles), [50.0, 90.0, 120.0])
-    np.testing.assert_allclose(classify_interpolated(errors, angles), truth, rtol=1e-9)
+    np.testing.assert_allclose(classify_interpolated(windows, templates, angles), truth, rtol=1e-9)
 
 
 def test_bad_signals_get_clear_errors():

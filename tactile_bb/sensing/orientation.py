@@ -3,8 +3,8 @@
 The paper's classifier: a template per wall angle, the mean of three runs of all
 channels over a fixed window from contact onset; the template of least mean squared
 error (eq. 3) wins; four-fold leave-one-run-out. Ours keeps the templates but
-interpolates: a V through the RMS distances to the best template and its two
-neighbours gives a continuous angle between them.
+interpolates: each window is projected onto the segments between neighbouring
+templates, and the closest segment gives a continuous angle.
 """
 
 from __future__ import annotations
@@ -44,24 +44,26 @@ def classify_paper(errors, angles) -> np.ndarray:
     return np.asarray(angles)[np.argmin(np.asarray(errors), -1)]
 
 
-def classify_interpolated(errors, angles) -> np.ndarray:
-    """Interpolate between the best template and its neighbours (degrees).
+def classify_interpolated(windows: Float[Array, "N L C"], templates: Float[Array, "A L C"], angles) -> np.ndarray:
+    """Interpolate between neighbouring templates (degrees).
 
-    Where the signals vary linearly with the angle, the RMS distance to the template
-    at angle a_i is c |a - a_i|: a V through the three distances around the minimum
-    gives a = a_best + step (d_left - d_right) / (d_left + d_right), exact for such
-    signals. The grid's ends fall back to the template."""
-    distance, angles = np.sqrt(np.maximum(np.asarray(errors), 0.0)), np.asarray(angles, float)
-    best = np.argmin(distance, -1)
-    inner = np.clip(best, 1, len(angles) - 2)
-    rows = np.arange(len(distance))
-    left, right = distance[rows, inner - 1], distance[rows, inner + 1]
-    total = left + right
-    offset = np.where(total > 0, (left - right) / np.where(total > 0, total, 1.0), 0.0)
-    step = angles[1] - angles[0]
-    estimate = angles[inner] + np.clip(offset, -1.0, 1.0) * step
-    at_edge = (best == 0) | (best == len(angles) - 1)
-    return np.where(at_edge, angles[best], estimate)
+    Each window is projected onto every segment between adjacent templates,
+    T_i + t (T_i+1 - T_i) with t in [0, 1]; the segment closest to it gives
+    a = a_i + t (a_i+1 - a_i). Exact for signals linear in the angle, and, unlike
+    interpolating the distances, unbiased where a window matches one template and
+    the two neighbours lie at very different distances (which the whiskers' on/off
+    contacts make common)."""
+    n, a = windows.shape[0], templates.shape[0]
+    x, t_flat = windows.reshape(n, -1), templates.reshape(a, -1)
+    step = t_flat[1:] - t_flat[:-1]  # [A-1, F]
+    norm2 = jnp.sum(step**2, -1)
+    dist2 = template_errors(windows, templates)[:, :-1] * x.shape[1]  # ||x - T_i||^2, [N, A-1]
+    along = x @ step.T - jnp.sum(t_flat[:-1] * step, -1)  # <x - T_i, D_i>
+    t = jnp.clip(along / jnp.where(norm2 > 0, norm2, 1.0), 0.0, 1.0)
+    residual = dist2 - 2 * t * along + t**2 * norm2
+    best = np.asarray(jnp.argmin(residual, -1))
+    angles = np.asarray(angles, float)
+    return angles[best] + np.asarray(t)[np.arange(n), best] * (angles[best + 1] - angles[best])
 
 
 def leave_one_run_out(windows, angle_deg, run) -> dict:
@@ -75,7 +77,7 @@ def leave_one_run_out(windows, angle_deg, run) -> dict:
         templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0) for a in angles])
         errors = template_errors(windows[test], templates)
         predictions["paper"][test] = classify_paper(errors, angles)
-        predictions["ours"][test] = classify_interpolated(errors, angles)
+        predictions["ours"][test] = classify_interpolated(windows[test], templates, angles)
     return {name: p - angle_deg for name, p in predictions.items()}
 
 
@@ -86,3 +88,20 @@ def summarise_errors(errors, angle_deg) -> dict:
     per_angle = {str(int(a)): float(np.mean(errors[angle_deg == a])) for a in np.unique(angle_deg)}
     return dict(mean_deg=float(errors.mean()), se_deg=float(errors.std(ddof=1)),
                 mean_abs_deg=float(np.abs(errors).mean()), per_angle_deg=per_angle)
+
+
+def off_grid_errors(windows, angle_deg) -> dict:
+    """Walls between the template angles: templates (mean of every run) at every
+    other angle, 20, 40, ...; predictions for the runs at the angles in between, by
+    both classifiers (errors in degrees)."""
+    windows, angle_deg = jnp.asarray(windows), np.asarray(angle_deg, float)
+    angles = np.unique(angle_deg)
+    if len(angles) < 3:
+        raise ValueError(f"angle_deg: off-grid tests need at least 3 angles, got {len(angles)}")
+    train, held = angles[::2], angles[1::2]
+    templates = jnp.stack([jnp.mean(windows[np.flatnonzero(angle_deg == a)], 0) for a in train])
+    test = np.flatnonzero(np.isin(angle_deg, held))
+    errors = template_errors(windows[test], templates)
+    truth = angle_deg[test]
+    return {"paper": classify_paper(errors, train) - truth,
+            "ours": classify_interpolated(windows[test], templates, train) - truth}

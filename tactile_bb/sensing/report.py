@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from tactile_bb.sensing.orientation import leave_one_run_out, prepare_windows, summarise_errors
+from tactile_bb.sensing.orientation import leave_one_run_out, off_grid_errors, prepare_windows, summarise_errors
 from tactile_bb.sensing.radial import (contact_features, cross_validated_errors, fit_linear, ours_design,
                                        paper_design, preprocess_counts, standard_error)
 
@@ -50,7 +50,11 @@ def orientation_report(data: dict) -> dict:
     meta = data["metadata"]
     windows = prepare_windows(data["counts"], data["onset"], meta["full_scale_rad"], meta["sample_rate_hz"])
     errors = leave_one_run_out(windows, data["angle_deg"], data["run"])
-    return {name: summarise_errors(e, data["angle_deg"]) for name, e in errors.items()}
+    off_grid = off_grid_errors(windows, data["angle_deg"])
+    return {name: dict(summarise_errors(e, data["angle_deg"]),
+                       off_grid_mean_abs_deg=float(np.mean(np.abs(off_grid[name]))),
+                       off_grid_rms_deg=float(np.sqrt(np.mean(np.square(off_grid[name])))))
+            for name, e in errors.items()}
 
 
 def calibration_posterior(f1, distance_mm, seed: int = 0, num_walkers: int = 16, num_steps: int = 1500):
@@ -102,6 +106,8 @@ def sensing_report(radial: dict, orientation: dict, seed: int = 0) -> dict:
                              orientation_mean_deg=ori[name]["mean_deg"], orientation_se_deg=ori[name]["se_deg"],
                              orientation_mean_abs_deg=ori[name]["mean_abs_deg"],
                              orientation_per_angle_deg=ori[name]["per_angle_deg"],
+                             orientation_off_grid_mean_abs_deg=ori[name]["off_grid_mean_abs_deg"],
+                             orientation_off_grid_rms_deg=ori[name]["off_grid_rms_deg"],
                              speed_ablation_se_mm=rad["speed_ablation_se_mm"][name])
     return dict(methods, paper_published=PAPER, calibrated_sigma_r_mm=sigma_r,
                 sensor_noise_counts=radial["metadata"]["noise_counts"],
@@ -123,6 +129,10 @@ def format_report(report: dict) -> str:
         lines.append(f"{name:44s}{report[name]['orientation_mean_deg']:6.1f}  {report[name]['orientation_se_deg']:6.1f}")
     lines.append(f"{'published':44s}{report['paper_published']['orientation_mean_deg']:6.1f}  "
                  f"{report['paper_published']['orientation_se_deg']:6.1f}")
+    lines += ["", "walls between the template angles (templates every 20 deg, tested half-way):"]
+    for name in ("paper", "ours"):
+        lines.append(f"{name:12s}mean abs {report[name]['orientation_off_grid_mean_abs_deg']:5.1f} deg, "
+                     f"rms {report[name]['orientation_off_grid_rms_deg']:5.1f} deg")
     lines += ["", "calibrated sigma_r per whisker (mm, emcee posterior predictive): "
               + ", ".join(f"{k}: {v:.2f}" for k, v in report["calibrated_sigma_r_mm"].items()),
               f"simulated sensor noise: {report['sensor_noise_counts']} ADC counts (16-bit)"]
