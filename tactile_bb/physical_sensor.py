@@ -10,12 +10,13 @@ report, as on the robot:
   robot over the whole free length;
 - surface orientation: the robot whisking against a wall at the contact surface's
   angle to its heading (the paper's orientation scenario; angles binned to
-  ``angle_bin_deg`` for the physics, fresh sensor noise per contact), classified by
-  templates built from an orientation dataset.
+  ``angle_bin_deg`` for the physics, fresh sensor noise per contact), read by the
+  angle regression fitted on an orientation dataset.
 
 The calibration's held-out errors (cross-validated radial errors; orientation
-errors of left-out runs and of walls half-way between the template angles) are the
-sigma_r and sigma_theta handed to the mapping model. Lengths: m in the physics, mm in the classifiers, dm in mapping.
+errors of left-out runs and of walls half-way between the calibration angles) are
+the sigma_r and sigma_theta handed to the mapping model. Lengths: m in the physics,
+mm in the classifiers, dm in mapping.
 """
 
 from __future__ import annotations
@@ -24,10 +25,10 @@ import math
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from tactile_bb.sensing.orientation import classify_interpolated, leave_one_run_out, prepare_windows
+from tactile_bb.sensing.orientation import (AngleRegression, fit_angle_regression, leave_one_run_out, predict_angle,
+                                            prepare_windows)
 from tactile_bb.sensing.radial import (contact_features, cross_validated_errors, fit_linear, ours_design,
                                        preprocess_counts, standard_error)
 from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, body_whisk_runs, sweep_runs
@@ -36,7 +37,7 @@ from tactile_bb.sim.physics import FULL_SCALE_RAD, read_sensor
 from tactile_bb.sim.whisker import WALL, WhiskerSpec
 
 RATE_RANGE = (math.pi / 12, math.pi / 4)  # rad/s, the radial dataset's turning speeds
-ANGLE_RANGE = (20.0, 160.0)  # degrees: the wall angles the orientation templates cover
+ANGLE_RANGE = (20.0, 160.0)  # degrees: the wall angles the orientation calibration covers
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,7 @@ class PhysicalSensorSettings:
     radial_step_mm: float = 10.0  # calibration contacts every this many mm from the tip ...
     radial_span_mm: float = 130.0  # ... over this much of the 140 mm free whisker
     radial_repeats: int = 3
-    orientation_step_deg: float = 10.0  # template angles, 20 ... 160
+    orientation_step_deg: float = 10.0  # calibration wall angles, 20 ... 160
     orientation_repeats: int = 4
     angle_bin_deg: float = 2.0  # resolution of the wall angles simulated for contacts
     noise_counts: float = 3.0
@@ -70,14 +71,14 @@ class PhysicalSensorSettings:
 @dataclass(frozen=True)
 class PhysicalSensor:
     """A calibrated sensor: per-whisker radial coefficients ``[W, F]`` (mm from the
-    tip), orientation templates ``[A, L, 2W]`` at ``angles_deg``, and the calibration's
-    held-out errors (RMS)."""
+    tip), the angle regression fitted on wall runs at ``angles_deg``, and the
+    calibration's held-out errors (RMS)."""
 
     spec: WhiskerSpec
     robot: PhysicalRobot
     settings: PhysicalSensorSettings
     radial_coef: np.ndarray
-    templates: np.ndarray
+    orientation_model: AngleRegression
     angles_deg: np.ndarray
     radial_se_mm: float
     orientation_se_deg: float
@@ -95,7 +96,7 @@ class PhysicalSensor:
     def summary(self) -> dict:
         return dict(radial_se_mm=self.radial_se_mm, orientation_se_deg=self.orientation_se_deg,
                     sigma_r_dm=self.sigma_r, sigma_theta_rad=self.sigma_theta, whiskers=self.robot.num_whiskers,
-                    template_angles_deg=self.angles_deg.tolist())
+                    calibration_angles_deg=self.angles_deg.tolist())
 
 
 def _radial_design(counts, spec: WhiskerSpec) -> np.ndarray:
@@ -122,16 +123,16 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
     walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats,
                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
-    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["ours"]
-    templates = np.stack([windows[walls["angle_deg"] == a].mean(0) for a in angles])
-    # Contacts meet walls at any angle: validate half-way between the templates too.
+    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["regression"]
+    model = fit_angle_regression(windows, walls["angle_deg"])
+    # Contacts meet walls at any angle: validate half-way between the calibration angles too.
     between = tuple(np.asarray(angles[:-1]) + settings.orientation_step_deg / 2)
     checks = orientation_dataset(seed + 2, spec, robot, between, 1, noise_counts=settings.noise_counts,
                                  behaviour=settings.behaviour)
     check_windows = prepare_windows(checks["counts"], checks["onset"], FULL_SCALE_RAD, spec.sample_rate)
-    off_grid = classify_interpolated(check_windows, jnp.asarray(templates), np.asarray(angles)) - checks["angle_deg"]
+    off_grid = predict_angle(model, check_windows) - checks["angle_deg"]
     angle_errors = np.concatenate([on_grid, off_grid])
-    return PhysicalSensor(spec, robot, settings, np.asarray(fit.coef), templates, np.asarray(angles),
+    return PhysicalSensor(spec, robot, settings, np.asarray(fit.coef), model, np.asarray(angles),
                           standard_error(errors), float(np.sqrt(np.mean(np.square(angle_errors)))))
 
 
@@ -176,6 +177,6 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
                               speeds, WALL, "c", rng, sensor.settings.noise_counts)
         counts = read_sensor(rng, rec.deflection[which], noise_counts=sensor.settings.noise_counts)
         windows = prepare_windows(counts, rec.onset[which], FULL_SCALE_RAD, spec.sample_rate)
-        estimate = classify_interpolated(windows, jnp.asarray(sensor.templates), sensor.angles_deg)
+        estimate = np.clip(predict_angle(sensor.orientation_model, windows), *ANGLE_RANGE)
         normal_out[pose_idx, w_idx] = np.angle(np.exp(1j * (heading + np.radians(estimate) + np.pi / 2)))
     return radial_out, normal_out

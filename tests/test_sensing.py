@@ -9,7 +9,8 @@ import pytest
 from scipy import signal
 
 from tactile_bb import cli
-from tactile_bb.sensing.orientation import classify_interpolated, classify_paper, leave_one_run_out, prepare_windows, template_errors
+from tactile_bb.sensing.orientation import (classify_interpolated, classify_paper, fit_angle_regression, leave_one_run_out,
+                                            predict_angle, prepare_windows, template_errors)
 from tactile_bb.sensing.preprocess import butter_lowpass, filtfilt, moving_average, smooth
 from tactile_bb.sensing.radial import cross_validated_errors, fit_linear, paper_design, preprocess_counts
 from tactile_bb.sensing.report import calibration_posterior
@@ -84,6 +85,20 @@ def test_interpolation_is_exact_for_signals_linear_in_the_angle():
     errors = template_errors(windows, templates)
     np.testing.assert_array_equal(classify_paper(errors, angles), [50.0, 90.0, 120.0])
     np.testing.assert_allclose(classify_interpolated(windows, templates, angles), truth, rtol=1e-9)
+
+
+def test_angle_regression_recovers_angles_between_its_training_angles():
+    """Windows whose features are linear in the angle (the centroids constant): a
+    barely penalised regression, fitted at 20, 40, ... 160, is exact in between to
+    the solver's tolerance (1e-4 relative on the coefficients)."""
+    direction = np.abs(np.random.default_rng(5).standard_normal((50, 2))) + 0.1
+    make = lambda angles: jnp.asarray(np.asarray(angles, float)[:, None, None] * direction[None])
+    train = np.arange(20, 161, 20, dtype=float)
+    model = fit_angle_regression(make(train), train, ridge=1e-9)
+    test = np.array([30.0, 75.0, 150.0])
+    np.testing.assert_allclose(predict_angle(model, make(test)), test, rtol=1e-3)
+    with pytest.raises(ValueError, match="ridge"):
+        fit_angle_regression(make(train), train, ridge=-1.0)
 
 
 def test_bad_signals_get_clear_errors():

@@ -4,17 +4,21 @@ The paper's classifier: a template per wall angle, the mean of three runs of all
 channels over a fixed window from contact onset; the template of least mean squared
 error (eq. 3) wins; four-fold leave-one-run-out. Ours keeps the templates but
 interpolates: each window is projected onto the segments between neighbouring
-templates, and the closest segment gives a continuous angle.
+templates, and the closest segment gives a continuous angle. Or it regresses the
+angle on features of the windows (which whiskers touch, how hard, when), a ridge
+least squares fitted with optimistix.
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from tactile_bb.sensing.preprocess import butter_lowpass, check_signals, smooth, window
+from tactile_bb.sensing.radial import fit_linear
 
 
 def prepare_windows(counts, onset, full_scale: float, sample_rate: float, seconds: float = 2.0,
@@ -66,18 +70,65 @@ def classify_interpolated(windows: Float[Array, "N L C"], templates: Float[Array
     return angles[best] + np.asarray(t)[np.arange(n), best] * (angles[best + 1] - angles[best])
 
 
+class AngleRegression(eqx.Module):
+    """A ridge regression of the wall angle (degrees) on standardised window features."""
+
+    mean: Float[Array, " F"]
+    scale: Float[Array, " F"]
+    coef: Float[Array, " F1"]
+
+
+def window_features(windows: Float[Array, "N L C"]) -> Float[Array, "N F"]:
+    """Per channel: peak magnitude (rad), mean (rad) and the magnitude's centroid in
+    time (fraction of the window): which whiskers touch, how hard and when."""
+    magnitude = jnp.abs(windows)
+    time = jnp.linspace(0.0, 1.0, windows.shape[1])[None, :, None]
+    centroid = jnp.sum(magnitude * time, 1) / jnp.maximum(jnp.sum(magnitude, 1), 1e-12)
+    return jnp.concatenate([jnp.max(magnitude, 1), jnp.mean(windows, 1), centroid], -1)
+
+
+def fit_angle_regression(windows, angle_deg, ridge: float = 0.1) -> AngleRegression:
+    """Least squares (optimistix, through `fit_linear`) of the angle on
+    `window_features`, with a ridge penalty ``ridge`` per row on every standardised
+    coefficient but the intercept. The default was picked on the seed-0 dataset among
+    0.01 ... 1 (no nested selection)."""
+    if ridge < 0:
+        raise ValueError(f"ridge must be >= 0, got {ridge}")
+    features = window_features(jnp.asarray(windows))
+    mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    z = (features - mean) / scale
+    n, f = z.shape
+    design = jnp.concatenate([jnp.concatenate([z, jnp.ones((n, 1), z.dtype)], 1),
+                              jnp.sqrt(ridge * n) * jnp.eye(f, f + 1, dtype=z.dtype)], 0)
+    target = jnp.concatenate([jnp.asarray(angle_deg, z.dtype), jnp.zeros(f, z.dtype)])
+    fit = fit_linear(design, target)
+    if not bool(fit.ok):
+        raise ValueError("the angle regression fit failed")
+    return AngleRegression(mean, scale, fit.coef)
+
+
+def predict_angle(model: AngleRegression, windows) -> np.ndarray:
+    """Regressed wall angles (degrees) of ``windows [N, L, C]``."""
+    z = (window_features(jnp.asarray(windows)) - model.mean) / model.scale
+    return np.asarray(z @ model.coef[:-1] + model.coef[-1])
+
+
 def leave_one_run_out(windows, angle_deg, run) -> dict:
-    """Four-fold protocol: for each run index, templates from the other runs (their mean
-    per angle), predictions for the held-out one, by both classifiers."""
+    """Four-fold protocol: for each run index, templates (their mean per angle) and the
+    angle regression from the other runs, predictions for the held-out one, by the
+    paper's rule, the template interpolation and the regression."""
     windows, angle_deg, run = jnp.asarray(windows), np.asarray(angle_deg, float), np.asarray(run)
     angles = np.unique(angle_deg)
-    predictions = {"paper": np.empty(len(run)), "ours": np.empty(len(run))}
+    predictions = {name: np.empty(len(run)) for name in ("paper", "interpolated", "regression")}
     for held in np.unique(run):
         train, test = run != held, np.flatnonzero(run == held)
         templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0) for a in angles])
         errors = template_errors(windows[test], templates)
         predictions["paper"][test] = classify_paper(errors, angles)
-        predictions["ours"][test] = classify_interpolated(windows[test], templates, angles)
+        predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles)
+        model = fit_angle_regression(windows[np.flatnonzero(train)], angle_deg[train])
+        predictions["regression"][test] = predict_angle(model, windows[test])
     return {name: p - angle_deg for name, p in predictions.items()}
 
 
@@ -93,7 +144,7 @@ def summarise_errors(errors, angle_deg) -> dict:
 def off_grid_errors(windows, angle_deg) -> dict:
     """Walls between the template angles: templates (mean of every run) at every
     other angle, 20, 40, ...; predictions for the runs at the angles in between, by
-    both classifiers (errors in degrees)."""
+    every estimator, the regression fitted on the same runs (errors in degrees)."""
     windows, angle_deg = jnp.asarray(windows), np.asarray(angle_deg, float)
     angles = np.unique(angle_deg)
     if len(angles) < 3:
@@ -103,5 +154,8 @@ def off_grid_errors(windows, angle_deg) -> dict:
     test = np.flatnonzero(np.isin(angle_deg, held))
     errors = template_errors(windows[test], templates)
     truth = angle_deg[test]
+    trained = np.flatnonzero(np.isin(angle_deg, train))
+    model = fit_angle_regression(windows[trained], angle_deg[trained])
     return {"paper": classify_paper(errors, train) - truth,
-            "ours": classify_interpolated(windows[test], templates, train) - truth}
+            "interpolated": classify_interpolated(windows[test], templates, train) - truth,
+            "regression": predict_angle(model, windows[test]) - truth}

@@ -101,15 +101,17 @@ def sensing_report(radial: dict, orientation: dict, seed: int = 0) -> dict:
         _, spread = calibration_posterior(f1[whisker == w], radial["distance_from_tip_mm"][whisker == w], seed)
         sigma_r[str(w + 1)] = spread
     methods = {}
-    for name in ("paper", "ours"):
+    # Our orientation estimator is the regression; the template interpolation is kept beside it.
+    for name, angle_method in (("paper", "paper"), ("ours", "regression")):
+        o = ori[angle_method]
         methods[name] = dict(radial_se_mm=rad["radial_se_mm"][name],
-                             orientation_mean_deg=ori[name]["mean_deg"], orientation_se_deg=ori[name]["se_deg"],
-                             orientation_mean_abs_deg=ori[name]["mean_abs_deg"],
-                             orientation_per_angle_deg=ori[name]["per_angle_deg"],
-                             orientation_off_grid_mean_abs_deg=ori[name]["off_grid_mean_abs_deg"],
-                             orientation_off_grid_rms_deg=ori[name]["off_grid_rms_deg"],
+                             orientation_mean_deg=o["mean_deg"], orientation_se_deg=o["se_deg"],
+                             orientation_mean_abs_deg=o["mean_abs_deg"], orientation_per_angle_deg=o["per_angle_deg"],
+                             orientation_off_grid_mean_abs_deg=o["off_grid_mean_abs_deg"],
+                             orientation_off_grid_rms_deg=o["off_grid_rms_deg"],
                              speed_ablation_se_mm=rad["speed_ablation_se_mm"][name])
-    return dict(methods, paper_published=PAPER, calibrated_sigma_r_mm=sigma_r,
+    interpolated = {f"orientation_{k}": v for k, v in ori["interpolated"].items()}
+    return dict(methods, template_interpolation=interpolated, paper_published=PAPER, calibrated_sigma_r_mm=sigma_r,
                 sensor_noise_counts=radial["metadata"]["noise_counts"],
                 radial_runs=int(len(whisker)), orientation_runs=int(len(orientation["run"])))
 
@@ -125,14 +127,16 @@ def format_report(report: dict) -> str:
     lines += ["", "speed confound (fit on slow whisks, test on fast): "
               + ", ".join(f"{n} {report[n]['speed_ablation_se_mm']:.2f} mm" for n in ("paper", "ours")),
               "", "orientation error (deg, leave-one-run-out)   mean      se"]
-    for name in ("paper", "ours"):
-        lines.append(f"{name:44s}{report[name]['orientation_mean_deg']:6.1f}  {report[name]['orientation_se_deg']:6.1f}")
+    rows = [("paper", report["paper"]), ("ours (regression)", report["ours"]),
+            ("template interpolation", report["template_interpolation"])]
+    for name, r in rows:
+        lines.append(f"{name:44s}{r['orientation_mean_deg']:6.1f}  {r['orientation_se_deg']:6.1f}")
     lines.append(f"{'published':44s}{report['paper_published']['orientation_mean_deg']:6.1f}  "
                  f"{report['paper_published']['orientation_se_deg']:6.1f}")
     lines += ["", "walls between the template angles (templates every 20 deg, tested half-way):"]
-    for name in ("paper", "ours"):
-        lines.append(f"{name:12s}mean abs {report[name]['orientation_off_grid_mean_abs_deg']:5.1f} deg, "
-                     f"rms {report[name]['orientation_off_grid_rms_deg']:5.1f} deg")
+    for name, r in rows:
+        lines.append(f"{name:24s}mean abs {r['orientation_off_grid_mean_abs_deg']:5.1f} deg, "
+                     f"rms {r['orientation_off_grid_rms_deg']:5.1f} deg")
     lines += ["", "calibrated sigma_r per whisker (mm, emcee posterior predictive): "
               + ", ".join(f"{k}: {v:.2f}" for k, v in report["calibrated_sigma_r_mm"].items()),
               f"simulated sensor noise: {report['sensor_noise_counts']} ADC counts (16-bit)"]
