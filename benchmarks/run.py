@@ -122,8 +122,10 @@ def bench_sampler(chains, quick):
     for n in chains:
         # Enough steps that every move type is drawn many times; fewer for big batches.
         steps = 200 if (quick or n >= 1024) else 500
-        run = jax.jit(lambda k: _anneal(k, problem, board, jnp.ones(steps), n, config, False).states.log_joint)
-        t = timed(run, jax.random.key(0), repeats=1 if n >= 1024 else 3, min_time=0.0)
+        # Problem and board as arguments, not constants: XLA would constant-fold their
+        # broadcasts over the chains (minutes of compile at 65536 chains).
+        run = jax.jit(lambda k, p, b: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint)
+        t = timed(run, jax.random.key(0), problem, board, repeats=1 if n >= 1024 else 3, min_time=0.0)
         yield ("sampler_proposals", n, n * steps / t, "proposals/s")
     yield reference
 
@@ -186,8 +188,8 @@ def bench_physics(quick):
 
 BENCHES = {
     "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
-    "sampler": lambda quick: bench_sampler([1, 64, 1024] if quick else [1, 64, 1024, 8192]
-                                           + ([65536] if jax.devices()[0].platform != "cpu" else []), quick),
+    "sampler": lambda quick, chains=None: bench_sampler(chains or ([1, 64, 1024] if quick else [1, 64, 1024, 8192]
+                                           + ([65536] if jax.devices()[0].platform != "cpu" else [])), quick),
     "map": bench_map,
     "physics": bench_physics,
 }
@@ -242,13 +244,15 @@ def main(argv=None):
     parser.add_argument("--only", choices=sorted(BENCHES), action="append", help="run only these benchmarks")
     parser.add_argument("--quick", action="store_true", help="fewer batches and repeats")
     parser.add_argument("--no-write", action="store_true", help="print only")
+    parser.add_argument("--chains", type=lambda v: [int(x) for x in v.split(",")], help="sampler chain counts, e.g. 8192,65536")
     args = parser.parse_args(argv)
     device = device_name()
     date = datetime.date.today().isoformat()
     vers = versions()
     rows = []
     for name in args.only or list(BENCHES):
-        for bench, batch, value, unit in BENCHES[name](args.quick):
+        run_bench = BENCHES[name](args.quick, args.chains) if name == "sampler" else BENCHES[name](args.quick)
+        for bench, batch, value, unit in run_bench:
             row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
             rows.append(row)
             print(f"{bench:32s} {batch:>6d} {value:14.4g} {unit}", flush=True)

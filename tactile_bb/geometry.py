@@ -86,8 +86,10 @@ def square_perimeter_distances(
     half = jnp.asarray(side) / 2
     ex, ey = jnp.abs(px) - half, jnp.abs(py) - half
     worst = jnp.maximum(ex, ey)
-    outside = jnp.sqrt(jnp.maximum(ex, 0.0) ** 2 + jnp.maximum(ey, 0.0) ** 2 + 1e-300)
-    dist = jnp.where(worst > 0, outside, -worst)
+    # sqrt only where the point is outside: sqrt'(0) = inf would make the unselected
+    # branch's gradient 0 * inf = NaN for points inside the square.
+    squared = jnp.where(worst > 0, jnp.maximum(ex, 0.0) ** 2 + jnp.maximum(ey, 0.0) ** 2, 1.0)
+    dist = jnp.where(worst > 0, jnp.sqrt(squared), -worst)
     # The nearest side maximises the projection on its outward normal: argmax over
     # (px, py, -px, -py), first index on ties.
     m, best = jnp.zeros(px.shape, jnp.int32), px

@@ -44,13 +44,14 @@ class MappingSettings:
     max_legs: int = 16
     acceptance: str = "rjmcmc"
     polish: bool = True
+    polish_steps: int = 200
     match_distance: float = 1.0
     match_angle: float = 0.25
     wall_distance: float = 4.0
     grid: tuple[int, int, int] = (10, 10, 4)
 
     def __post_init__(self):
-        for name in ("num_chains", "steps_per_level", "max_tables", "max_legs"):
+        for name in ("num_chains", "steps_per_level", "max_tables", "max_legs", "polish_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"MappingSettings.{name} must be >= 1, got {getattr(self, name)}")
         if self.acceptance not in ("rjmcmc", "paper"):
@@ -119,15 +120,16 @@ def simulate_shapelets(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, 
     return flat(xy)[idx], flat(theta)[idx], mask, flat(contacts.obj)[idx], contacts
 
 
-def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets) -> Board:
-    """Structure fixed, maximise the log-joint over every active pose (BFGS, optimistix)."""
+def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets, max_steps: int = 200) -> Board:
+    """Structure fixed, maximise the log-joint over every active pose (BFGS, optimistix,
+    at most ``max_steps`` iterations; a board keeps its poses unless the result is better)."""
     def one(board, sh):
         def loss(y, _):
             b = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, y)
             return -log_joint(params, b, sh)
 
         y0 = (board.table_pose, board.leg_pose)
-        sol = optx.minimise(loss, optx.BFGS(rtol=1e-6, atol=1e-6), y0, max_steps=200, throw=False)
+        sol = optx.minimise(loss, optx.BFGS(rtol=1e-6, atol=1e-6), y0, max_steps=max_steps, throw=False)
         better = loss(sol.value, None) <= loss(y0, None)
         y = jax.tree.map(lambda a, b: jnp.where(better, a, b), sol.value, y0)
         return eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, y)
@@ -135,7 +137,7 @@ def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets) -> B
     return jax.vmap(one)(boards, shapelets)
 
 
-_polish_jit = jax.jit(polish_tables)
+_polish_jit = jax.jit(polish_tables, static_argnums=3)
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
@@ -155,11 +157,20 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
                                leg_width=arena.leg_width, **sigmas) if params is None else params
     start = time.perf_counter()
+    stage_s, mark = {}, [start]
+
+    def lap(name, *arrays):
+        jax.block_until_ready(arrays)
+        now = time.perf_counter()
+        stage_s[name] = now - mark[0]
+        mark[0] = now
+
     key = jax.random.key(seed)
     k_sense, k_infer = jax.random.split(key)
     poses = pose_grid(arena, *settings.grid)
     bar.set_postfix_str("contacts")
     xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise, sensor=sensor)
+    lap("contacts")
     bar.update()
     bar.set_postfix_str(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
     dtype = jnp.zeros(()).dtype
@@ -172,10 +183,12 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     best = jnp.argmax(result.states.map_log_joint, -1)
     boards = jax.tree.map(lambda x: x[jnp.arange(poses.shape[0]), best], result.states.map_board)
     raw = np.asarray(boards.table_pose)
+    lap("inference")
     bar.update()
     bar.set_postfix_str("polish")
     if settings.polish:
-        boards = _polish_jit(params, boards, shapelets)
+        boards = _polish_jit(params, boards, shapelets, settings.polish_steps)
+    lap("polish", boards)
     bar.update()
     bar.set_postfix_str("scoring")
     active = np.asarray(boards.table_active)
@@ -189,6 +202,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     from tactile_bb.scoring import score_mapping
 
     out.metrics = score_mapping(out, params)
+    lap("scoring")
+    out.metrics["stage_s"] = stage_s
     out.metrics["sensor"] = "geometric" if sensor is None else dict(kind="physics", **sensor.summary())
     bar.update()
     bar.close()

@@ -7,12 +7,15 @@ import math
 
 import numpy as np
 
-from tactile_bb.geometry import wrap_angle
 
 
 def heading_error(a, b) -> np.ndarray:
-    """Heading difference modulo a table's half-turn symmetry (rad, in [0, pi/2])."""
-    return np.abs(np.asarray(wrap_angle(np.asarray(a) - np.asarray(b), math.pi)))
+    """Heading difference modulo a table's half-turn symmetry (rad, in [0, pi/2]).
+
+    NumPy, not ``geometry.wrap_angle``: eager JAX ops compile once per new shape, and
+    every run brings new numbers of predictions."""
+    shifted = np.asarray(a, float) - np.asarray(b, float) + math.pi / 2
+    return np.abs(shifted - math.pi * np.floor(shifted / math.pi) - math.pi / 2)
 
 
 def match_tables(predicted, truth, max_distance: float, max_angle: float) -> np.ndarray:
@@ -82,13 +85,15 @@ def score_mapping(result, params) -> dict:
 
     # Shapelets per inferred table: queue reports that lie on one of its four legs' sides.
     per_table = []
-    half = float(params.leg_width) / 2
+    # Read once: a parameter read on an accelerator is a device-to-host copy.
+    width, breadth = float(params.table_width), float(params.table_breadth)
+    reach = float(params.leg_width) / 2 * math.sqrt(2) + 3 * float(params.sigma_r)
     for p, tables in enumerate(predicted):
         xy = result.shapelet_xy[p][result.shapelet_mask[p]]
         for t in tables:
-            corners = _corners(t, float(params.table_width), float(params.table_breadth))
+            corners = _corners(t, width, breadth)
             d = np.min(np.linalg.norm(xy[:, None] - corners[None], axis=-1), 1) if len(xy) else np.zeros(0)
-            per_table.append(int(np.sum(d < half * math.sqrt(2) + 3 * float(params.sigma_r))))
+            per_table.append(int(np.sum(d < reach)))
     per_table = np.asarray(per_table)
     return {
         "precision": precision, "recall": recall, "f1": f1,

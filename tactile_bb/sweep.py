@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from tactile_bb.mapping import MappingSettings, run_mapping
 
-COLUMNS = ("noise", "seed", "precision", "recall", "f1", "pose_error", "phantoms", "phantoms_near_walls",
+COLUMNS = ("noise", "seed", "precision", "recall", "f1", "pose_error", "pose_error_unpolished", "phantoms", "phantoms_near_walls",
            "tables_found", "map_tables", "runtime_s")
 
 
@@ -54,6 +54,6 @@ def run_sweep(arena, noises, seeds, out: str | Path, settings: MappingSettings =
     with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
-        writer.writerows({k: r[k] for k in COLUMNS} for r in rows)
+        writer.writerows({k: r.get(k) for k in COLUMNS} for r in rows)  # rows of older runs may lack a column
     os.replace(tmp, out / "sweep.csv")
     return rows

@@ -36,6 +36,20 @@ def test_square_perimeter_distance_cases(point, dist, side):
         assert int(m) == side
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_perimeter_distance_gradient_finite_inside_and_outside(dtype):
+    # A point inside the square once gave NaN gradients in float32 (sqrt'(0) in the
+    # unselected branch), which silently stopped every polish of such a board.
+    def dist(pose, point):
+        return g.square_perimeter_distance(point, pose, 0.5)[0]
+
+    pose = jnp.zeros(3, dtype)
+    inside = jax.grad(dist)(pose, jnp.array([0.1, 0.0], dtype))
+    np.testing.assert_allclose(np.asarray(inside), [1.0, 0.0, 0.0], atol=1e-6)
+    outside = jax.grad(dist)(pose, jnp.array([1.0, 0.0], dtype))
+    np.testing.assert_allclose(np.asarray(outside), [-1.0, 0.0, 0.0], atol=1e-6)
+
+
 def test_perimeter_distance_matches_reference_random():
     rng = np.random.default_rng(0)
     f = jax.jit(g.square_perimeter_distance)

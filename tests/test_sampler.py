@@ -212,3 +212,29 @@ def test_map_recovers_clean_table_in_95_of_100_seeds():
                 hits += 1
                 break
     assert hits >= 95, hits
+
+
+@pytest.mark.parametrize("table_size", [(6.0, 4.0, 0.5), (3.0, 1.5, 0.5), (2.0, 4.5, 0.5)])
+def test_table_proposal_corner_hits_by_cells_match_every_offset(table_size):
+    # The one-test-per-pair rule must count exactly what comparing each pair with all
+    # 16 corner offsets counts (for table sizes whose offsets lie over 2 radii apart,
+    # where the rule applies), for orphans placed at, near and between corners.
+    from tactile_bb.geometry import rect_corners
+    from tactile_bb.inference.proposals import filled_by_cells, filled_by_offsets
+
+    rng = np.random.default_rng(0)
+    size = jnp.asarray(table_size)
+    radius = 0.6
+    for trial in range(40):
+        pose = np.array([0.0, 0.0, rng.uniform(-math.pi, math.pi)])
+        corners = np.asarray(rect_corners(jnp.asarray(pose), table_size[0], table_size[1]))
+        near = corners[rng.integers(0, 4, 10)] + rng.normal(0, 0.4, (10, 2))  # some inside the radius, some not
+        points = np.concatenate([near, rng.uniform(-6, 6, (6, 2))])
+        heading = pose[2] + rng.integers(0, 4, 16) * math.pi / 2 + rng.normal(0, 0.05, 16)
+        dx, dy = points[None, :, 0] - points[:, None, 0], points[None, :, 1] - points[:, None, 1]
+        c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+        local_x, local_y = jnp.asarray(c * dx + s * dy), jnp.asarray(c * dy - s * dx)
+        usable = jnp.asarray((rng.uniform(size=(16, 16)) < 0.9) & ~np.eye(16, dtype=bool))
+        expected = np.asarray(filled_by_offsets(local_x, local_y, usable, size, radius))
+        assert expected.sum() > 0
+        np.testing.assert_array_equal(np.asarray(filled_by_cells(local_x, local_y, usable, size, radius)), expected)

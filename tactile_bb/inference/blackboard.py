@@ -5,7 +5,9 @@ involutive pair of mutually reverse moves (birth/death of orphan legs, of child 
 of tables with the legs they adopt) that draws a direction bit, builds that side's
 proposal (under ``vmap`` both sides, selected per chain) and pays one local delta. Kernels follow
 ``kernel(key, state, problem, beta, config) -> (state, MoveInfo)`` for one chain;
-the driver vmaps them over chains and scans over steps.
+each is ``apply_verdict`` after a proposer that returns the move's ``Verdict`` (the
+rows it writes). The driver vmaps the proposers over chains, applies their verdicts
+outside its ``lax.switch`` and scans over steps.
 
 Acceptance rules:
   ``"rjmcmc"``  Metropolis-Hastings / reversible jump with every proposal density:
@@ -198,28 +200,58 @@ def _select(accept, new, old):
     return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
 
 
-def _commit(state: ChainState, accept, board, new_sums, new_links, delta) -> ChainState:
-    """``board`` is the board after the move's verdict (written row by row, so that a
-    step does not copy every slot of every chain)."""
-    sums = jnp.where(accept, new_sums, state.cause_sums)
-    links = jnp.where(accept, new_links, state.leg_linked)
-    lj = state.log_joint + jnp.where(accept, delta, 0.0)
-    return ChainState(board, sums, links, lj, state.map_board, state.map_log_joint)
+class Verdict(eqx.Module):
+    """What one move writes into its chain, decided but not yet applied: at most one
+    leg row and one table row (slot = capacity: no write), the leg-parent columns and
+    the updated caches. Moves return verdicts so that the driver applies them outside
+    its ``lax.switch``, where the writes update the carried boards in place: a branch
+    that returned whole boards would copy every board of every chain each step."""
+
+    leg_slot: Int[Array, ""]
+    leg: LegRow
+    table_slot: Int[Array, ""]
+    table: TableRow
+    leg_parent: Int[Array, " M"]
+    leg_corner: Int[Array, " M"]
+    cause_sums: Float[Array, " S"]
+    leg_linked: Bool[Array, " M"]
+    log_joint: Float[Array, ""]
+
+
+def apply_verdict(state: ChainState, verdict: Verdict) -> ChainState:
+    """``state`` after ``verdict`` (one chain); the MAP is left to ``track_map``."""
+    board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), state.board, (verdict.leg_parent, verdict.leg_corner))
+    j, row = verdict.leg_slot, verdict.leg
+    board = eqx.tree_at(
+        lambda b: (b.leg_pose, b.leg_width, b.leg_texture, b.leg_parent, b.leg_corner, b.leg_active), board,
+        tuple(column.at[j].set(value, mode="drop") for column, value in (
+            (board.leg_pose, row.pose), (board.leg_width, row.width), (board.leg_texture, row.texture),
+            (board.leg_parent, row.parent), (board.leg_corner, row.corner), (board.leg_active, row.active))))
+    k, table = verdict.table_slot, verdict.table
+    board = eqx.tree_at(
+        lambda b: (b.table_pose, b.table_size, b.table_texture, b.table_active), board,
+        tuple(column.at[k].set(value, mode="drop") for column, value in (
+            (board.table_pose, table.pose), (board.table_size, table.size), (board.table_texture, table.texture),
+            (board.table_active, table.active))))
+    return ChainState(board, verdict.cause_sums, verdict.leg_linked, verdict.log_joint, state.map_board,
+                      state.map_log_joint)
 
 
 def track_map(states: ChainState) -> ChainState:
     """Record each chain's board as its MAP where its log-joint beats the MAP's, for a
-    batch of chains of any shape. The boards are copied only on steps where some chain
-    improved (a step's kernel leaves the MAP alone)."""
+    batch of chains of any shape: a scatter of the improved chains' boards only (the
+    others get an out-of-range index and are dropped), in place on the carried MAPs."""
     better = states.log_joint > states.map_log_joint
+    n = better.size
+    index = jnp.where(better.reshape(-1), jnp.arange(n), n)
 
-    def record():
-        pick = lambda a, b: jnp.where(better.reshape(better.shape + (1,) * (a.ndim - better.ndim)), a, b)
-        return jax.tree.map(pick, states.board, states.map_board)
+    def put(old, new):
+        flat = lambda a: a.reshape((n,) + a.shape[better.ndim:])
+        return flat(old).at[index].set(flat(new), mode="drop").reshape(old.shape)
 
-    map_board = jax.lax.cond(jnp.any(better), record, lambda: states.map_board)
     return eqx.tree_at(lambda s: (s.map_board, s.map_log_joint), states,
-                       (map_board, jnp.maximum(states.log_joint, states.map_log_joint)))
+                       (jax.tree.map(put, states.map_board, states.board),
+                        jnp.maximum(states.log_joint, states.map_log_joint)))
 
 
 def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q, valid, move, overflow=False):
@@ -232,9 +264,12 @@ def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q
         valid = valid & _leg_placed(config, new_board, links, j)
         valid = valid & _table_supported(new_board, links, old_parent) & _table_supported(new_board, links, new_row.parent)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
-    board = set_leg(state.board, j, _select(accept, new_row, leg_row(state.board, j)))
-    state = _commit(state, accept, board, sums, links, delta)
-    return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    board = state.board
+    verdict = Verdict(
+        jnp.where(accept, j, board.max_legs), new_row, jnp.int32(board.max_tables), table_row(board, 0),
+        board.leg_parent, board.leg_corner, jnp.where(accept, sums, state.cause_sums),
+        jnp.where(accept, links, state.leg_linked), state.log_joint + jnp.where(accept, delta, 0.0))
+    return verdict, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
 
 
 def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move, overflow=False):
@@ -251,11 +286,12 @@ def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent,
         placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
-    board = set_table(state.board, k, _select(accept, new_row, table_row(state.board, k)))
-    board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board,
-                        (jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner)))
-    state = _commit(state, accept, board, state.cause_sums, state.leg_linked, delta)
-    return state, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    board = state.board
+    verdict = Verdict(
+        jnp.int32(board.max_legs), leg_row(board, 0), jnp.where(accept, k, board.max_tables), new_row,
+        jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner),
+        state.cause_sums, state.leg_linked, state.log_joint + jnp.where(accept, delta, 0.0))
+    return verdict, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
 
 
 def _first_free(active):
@@ -272,7 +308,7 @@ def _new_leg(params, pose, parent, corner, active=True):
 
 
 # ------------------------------------------------------------------ kernels
-def leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death."""
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params, sh = state.board, problem.params, problem.shapelets
@@ -296,7 +332,7 @@ def leg_birth_death(key, state: ChainState, problem: Problem, beta, config: Samp
     return _leg_move(k_acc, state, problem, beta, config, j, row, ratio, valid, 0, overflow=overflow)
 
 
-def child_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """A table proposes a leg at one of its corners, Q(ch(T) | T), paired with the death
     of a leg that has a parent."""
     k_dir, k_table, k_corner, k_pose, k_pick, k_acc = jax.random.split(key, 6)
@@ -338,10 +374,20 @@ def adoption(board: Board, table_pose, table_size, k, orphans, radius):
     return jnp.where(adopt, k, board.leg_parent), jnp.where(adopt, nearest, board.leg_corner), adopt
 
 
-def table_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_table_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """An orphan leg proposes a table with itself at a corner, Q(pa(L) | L); the new
     table adopts nearby orphans by rule A. Paired with a table's death, which orphans
     its legs (and is impossible unless A would re-adopt exactly them)."""
+    # The corner-count rule is picked here, outside the per-chain direction below: a
+    # cond nested in a batched cond would run both of its branches. The model's
+    # table size is shared by the chains, so this one stays a branch.
+    size = problem.params.table_size.astype(state.board.table_pose.dtype)
+    return jax.lax.cond(Q.cells_apply(size, config.scales),
+                        lambda: _table_birth_death(key, state, problem, beta, config, "cells"),
+                        lambda: _table_birth_death(key, state, problem, beta, config, "offsets"))
+
+
+def _table_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig, rule: str):
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params = state.board, problem.params
     size = params.table_size.astype(board.table_pose.dtype)
@@ -350,7 +396,7 @@ def table_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
 
     def birth_side():
         free, full = _first_free(board.table_active)
-        components = Q.table_components(board, orphans, size, config.scales)
+        components = Q.table_components(board, orphans, size, config.scales, rule)
         pose = Q.sample_table(k_pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
         parent, corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
         log_q = Q.log_q_table(pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
@@ -366,11 +412,12 @@ def table_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
         after = eqx.tree_at(lambda b: (b.table_active, b.leg_parent, b.leg_corner), board,
                             (board.table_active.at[k].set(False), parent, corner))
         after_orphans = _orphans(after)
-        r_parent, r_corner, _ = adoption(after, board.table_pose[k], board.table_size[k], k, after_orphans,
-                                         config.adopt_radius)
-        reversible = jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
-        components = Q.table_components(after, after_orphans, board.table_size[k], config.scales)
-        log_q_rev = Q.log_q_table(board.table_pose[k], after, components, board.table_size[k], config.scales,
+        # The reverse is a birth, which makes tables of the model's size only.
+        r_parent, r_corner, _ = adoption(after, board.table_pose[k], size, k, after_orphans, config.adopt_radius)
+        reversible = (jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
+                      & jnp.all(board.table_size[k] == size))
+        components = Q.table_components(after, after_orphans, size, config.scales, rule)
+        log_q_rev = Q.log_q_table(board.table_pose[k], after, components, size, config.scales,
                                   problem.domain, problem.table_candidates)
         row = TableRow(board.table_pose[k], board.table_size[k], jnp.zeros((), size.dtype), jnp.asarray(False))
         return k, row, parent, corner, log_q_rev + jnp.log(jnp.maximum(count, 1.0)), (count > 0) & reversible, jnp.asarray(False)
@@ -379,7 +426,7 @@ def table_birth_death(key, state: ChainState, problem: Problem, beta, config: Sa
     return _table_move(k_acc, state, problem, beta, config, slot, row, parent, corner, ratio, valid, 2, overflow=overflow)
 
 
-def reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """Change of parent: a leg picks uniformly among the null cause, every (table,
     corner) within ``adopt_radius`` and its current parent; the Hastings factor is the
     ratio of the two option counts (they differ when the current parent is far)."""
@@ -403,7 +450,7 @@ def reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConf
     return _leg_move(k_acc, state, problem, beta, config, j, new_row, log_ratio_q, n_legs > 0, 3)
 
 
-def leg_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_leg_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """Random-walk move of one leg's pose (symmetric)."""
     k_leg, k_step, k_acc = jax.random.split(key, 3)
     j, n_legs = Q.choose(k_leg, state.board.leg_active)
@@ -413,7 +460,7 @@ def leg_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConf
     return _leg_move(k_acc, state, problem, beta, config, j, new_row, jnp.zeros(()), n_legs > 0, 4)
 
 
-def table_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+def propose_table_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """Random-walk move of one table's pose, its legs staying attached (symmetric)."""
     k_table, k_step, k_acc = jax.random.split(key, 3)
     board = state.board
@@ -425,6 +472,22 @@ def table_walk(key, state: ChainState, problem: Problem, beta, config: SamplerCo
                        jnp.zeros(()), n_tables > 0, 5)
 
 
+PROPOSERS = (propose_leg_birth_death, propose_child_birth_death, propose_table_birth_death, propose_reparent,
+             propose_leg_walk, propose_table_walk)
+
+
+def as_kernel(proposer):
+    """A move as a kernel ``(key, state, problem, beta, config) -> (state, MoveInfo)``."""
+    def kernel(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
+        verdict, info = proposer(key, state, problem, beta, config)
+        return apply_verdict(state, verdict), info
+
+    kernel.__name__ = kernel.__qualname__ = proposer.__name__.removeprefix("propose_")
+    kernel.__doc__ = proposer.__doc__
+    return kernel
+
+
+leg_birth_death, child_birth_death, table_birth_death, reparent, leg_walk, table_walk = map(as_kernel, PROPOSERS)
 KERNELS = (leg_birth_death, child_birth_death, table_birth_death, reparent, leg_walk, table_walk)
 
 

@@ -7,6 +7,8 @@ finite candidate set (a test mode that makes the state space enumerable).
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -69,21 +71,45 @@ def _matches(pose, candidates):
     return gap < _MATCH_TOL
 
 
+def prefix_sum(x: Array) -> Array:
+    """Inclusive cumulative sum of a 1-D array, in two levels (blocks of about sqrt(N)).
+
+    XLA lowers ``cumsum`` to a windowed reduction whose work grows as N**2 on GPUs,
+    which made a 256-way draw the dearest step of a table birth there."""
+    n = x.shape[0]
+    block = int(round(math.sqrt(n)))
+    if block < 4:
+        return jnp.cumsum(x)
+    rows = jnp.pad(x, (0, (-n) % block)).reshape(-1, block)
+    inner = jnp.cumsum(rows, -1)
+    offset = jnp.cumsum(inner[:, -1]) - inner[:, -1]
+    return (inner + offset[:, None]).reshape(-1)[:n]
+
+
 def choose(key: PRNGKeyArray, mask: Bool[Array, " N"]) -> tuple[Int[Array, ""], Int[Array, ""]]:
     """Uniform index among ``mask``'s true entries (0 if none), and how many there are.
 
     One random integer and a cumulative count: Gumbel noise over the whole mask would
     cost a random draw per slot."""
-    rank = jnp.cumsum(mask)
+    rank = prefix_sum(mask.astype(int))  # the default integer type, as cumsum of a mask gives
     count = rank[-1]
     pick = jax.random.randint(key, (), 0, jnp.maximum(count, 1))
-    return jnp.argmax(rank > pick).astype(jnp.int32), count
+    # rank is non-decreasing: the first entry whose rank exceeds pick has index #(rank <= pick).
+    return jnp.where(count > 0, jnp.sum(rank <= pick), 0).astype(jnp.int32), count
+
+
+def first_true(mask: Bool[Array, " N"], size: int) -> Int[Array, " size"]:
+    """Indices of the first ``size`` true entries of ``mask`` in order, 0 past the last
+    (``jnp.nonzero(mask, size=size, fill_value=0)`` without its scatter)."""
+    rank = prefix_sum(mask.astype(int))  # the default integer type, as cumsum of a mask gives
+    index = jnp.sum(rank[None, :] <= jnp.arange(size)[:, None], -1)
+    return jnp.where(jnp.arange(size) < rank[-1], index, 0).astype(jnp.int32)
 
 
 def categorical(key: PRNGKeyArray, log_p: Float[Array, " N"]) -> Int[Array, ""]:
     """An index drawn with probabilities ``exp(log_p)`` (normalised or not), by inverting
     the cumulative sum with one uniform draw."""
-    cdf = jnp.cumsum(jnp.exp(log_p - jnp.max(log_p)))
+    cdf = prefix_sum(jnp.exp(log_p - jnp.max(log_p)))
     u = jax.random.uniform(key, (), cdf.dtype) * cdf[-1]
     return jnp.minimum(jnp.sum(cdf <= u), log_p.shape[0] - 1).astype(jnp.int32)
 
@@ -197,6 +223,22 @@ _OFFSET_COEFFS, _OFFSET_INDEX = _corner_offset_table()
 _OFFSET_USES = np.stack([np.sum(_OFFSET_INDEX == u, -1).reshape(-1) for u in range(len(_OFFSET_COEFFS))])
 
 
+def _offset_cells():
+    """Each offset's coordinates as indices into (-w, -b, 0, b, w): a quarter-turned
+    corner offset has x and y each one of these. Returns the offset of every
+    (x, y) cell (-1 where none: (0, 0), (+-w, +-w), (+-b, +-b)) and, per component
+    (c, q), the bit mask of the offsets of its other three corners."""
+    position = {(-1, 0): 0, (0, -1): 1, (0, 0): 2, (0, 1): 3, (1, 0): 4}
+    cell = np.full(25, -1)
+    for u, a in enumerate(_OFFSET_COEFFS):
+        cell[position[tuple(a[0])] * 5 + position[tuple(a[1])]] = u
+    masks = (_OFFSET_USES.astype(np.int64) << np.arange(len(_OFFSET_COEFFS))[:, None]).sum(0)
+    return cell, masks.astype(np.int32)
+
+
+_CELL_OFFSET, _COMPONENT_MASKS = _offset_cells()
+
+
 class TableComponents(eqx.Module):
     """The data-driven part of the table proposal: the orphans gathered into ``K`` slots
     and the normalised log-probabilities of the components (orphan, corner c, quarter
@@ -209,24 +251,57 @@ class TableComponents(eqx.Module):
     usable: Bool[Array, ""]
 
 
-def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales) -> TableComponents:
+def filled_by_offsets(local_x, local_y, usable, table_size, radius) -> Float[Array, "K 4 4"]:
+    """For each orphan j (rows) and component (c, q): how many of the table's other
+    corners hold a usable orphan i within ``radius``, orphan i at ``(local_x, local_y)
+    [j, i]`` in j's frame. Every pair against every distinct offset."""
+    K = local_x.shape[0]
+    offsets = jnp.einsum("uab,b->ua", jnp.asarray(_OFFSET_COEFFS, table_size.dtype), table_size[:2])  # [U, 2]
+    gap = (local_x[..., None] - offsets[:, 0]) ** 2 + (local_y[..., None] - offsets[:, 1]) ** 2  # [j, i, U]
+    hit = jnp.any((gap < radius**2) & usable[..., None], 1)  # [j, U]
+    return (hit.astype(table_size.dtype) @ jnp.asarray(_OFFSET_USES, table_size.dtype)).reshape(K, 4, 4)
+
+
+def filled_by_cells(local_x, local_y, usable, table_size, radius) -> Float[Array, "K 4 4"]:
+    """`filled_by_offsets` when the offsets' coordinates (0, +-b, +-w) lie more than
+    ``2 * radius`` apart: a pair can then only match the offset nearest on each axis,
+    so each pair is tested once and its hit kept as a bit (4x fewer operations)."""
+    K = local_x.shape[0]
+    w, b = table_size[0], table_size[1]
+    values = jnp.stack([-w, -b, jnp.zeros_like(w), b, w])
+    ix = jnp.argmin(jnp.abs(local_x[..., None] - values), -1)
+    iy = jnp.argmin(jnp.abs(local_y[..., None] - values), -1)
+    u = jnp.asarray(_CELL_OFFSET)[ix * 5 + iy]
+    near = (local_x - values[ix]) ** 2 + (local_y - values[iy]) ** 2 < radius**2
+    bits = jnp.where((u >= 0) & near & usable, jnp.left_shift(1, jnp.maximum(u, 0)), 0).astype(jnp.int32)
+    hits = jax.lax.reduce(bits, np.int32(0), jax.lax.bitwise_or, (1,))  # [j]
+    return jax.lax.population_count(hits[:, None] & jnp.asarray(_COMPONENT_MASKS)).astype(table_size.dtype).reshape(K, 4, 4)
+
+
+def cells_apply(table_size, scales: ProposalScales) -> Bool[Array, ""]:
+    """Whether `filled_by_cells` counts exactly for tables of ``table_size``."""
+    w, b = table_size[0], table_size[1]
+    return (jnp.minimum(w, b) > 2 * scales.corner_radius) & (jnp.abs(w - b) > 2 * scales.corner_radius)
+
+
+def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales,
+                     rule: str = "offsets") -> TableComponents:
     """Hough-like weights: ``corner_boost`` per other corner of the resulting table that
     an orphan already fills, found by comparing every orphan pair in the first one's
-    frame with the 16 distinct corner offsets."""
+    frame with the 16 distinct corner offsets (``rule="offsets"``), or with the nearest
+    one only (``"cells"``, exact where `cells_apply`)."""
     K = min(scales.max_partners, board.max_legs)
     n_orphans = jnp.sum(orphan)
-    slots = jnp.nonzero(orphan, size=K, fill_value=0)[0].astype(jnp.int32)  # the orphans, in slot order
+    slots = first_true(orphan, K)  # the orphans, in slot order
     present = jnp.arange(K) < n_orphans
     pose = board.leg_pose[slots]  # [K, 3]
     # x and y kept as separate arrays: a trailing axis of 2 vectorises badly on CPUs.
     dx, dy = pose[None, :, 0] - pose[:, None, 0], pose[None, :, 1] - pose[:, None, 1]  # [j, i]
     c, s = jnp.cos(pose[:, 2])[:, None], jnp.sin(pose[:, 2])[:, None]
     local_x, local_y = c * dx + s * dy, c * dy - s * dx  # in j's frame
-    offsets = jnp.einsum("uab,b->ua", jnp.asarray(_OFFSET_COEFFS, table_size.dtype), table_size[:2])  # [U, 2]
-    gap = (local_x[..., None] - offsets[:, 0]) ** 2 + (local_y[..., None] - offsets[:, 1]) ** 2  # [j, i, U]
     usable = present[None, :] & present[:, None] & ~jnp.eye(K, dtype=bool)
-    hit = jnp.any((gap < scales.corner_radius**2) & usable[..., None], 1)  # [j, U]
-    filled = (hit.astype(table_size.dtype) @ jnp.asarray(_OFFSET_USES, table_size.dtype)).reshape(K, 4, 4)  # [j, c, q]
+    count = filled_by_cells if rule == "cells" else filled_by_offsets
+    filled = count(local_x, local_y, usable, table_size, scales.corner_radius)  # [j, c, q]
     log_w = jnp.where(present[:, None, None], scales.corner_boost * filled, -jnp.inf)
     log_p = log_w - jax.nn.logsumexp(jnp.where(jnp.any(present), log_w, 0.0))
     return TableComponents(slots, log_p, (n_orphans > 0) & (n_orphans <= K))

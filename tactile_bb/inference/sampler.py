@@ -83,25 +83,36 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
     batch_shape = betas.shape
     keys = jax.random.split(k_chains, int(np.prod(batch_shape))).reshape(batch_shape + k_chains.shape)
 
-    def batched(kernel):
-        fn = lambda k, s, b: kernel(k, s, problem, b, config)
+    def batched(fn):
         for _ in range(chain_axes):
             fn = jax.vmap(fn)
-        return lambda: fn(keys, states, betas)
+        return fn
 
-    states, info = jax.lax.switch(move, [batched(kernel) for kernel in bb.KERNELS])
+    def branch(proposer):
+        return lambda: batched(lambda k, s, b: proposer(k, s, problem, b, config))(keys, states, betas)
+
+    # The switch returns verdicts (a few rows per chain), applied to the boards
+    # outside it, in place.
+    verdicts, info = jax.lax.switch(move, [branch(proposer) for proposer in bb.PROPOSERS])
+    states = batched(bb.apply_verdict)(states, verdicts)
     return bb.track_map(states), info
 
 
 def _maintain(t, states, problem, config, chain_axes):
     """Periodic exact refresh of the caches (and the paper's pruning)."""
-    def do(s):
-        fn = lambda x: bb.prune_and_refresh(problem, x, config)
+    due = (t % config.refresh_every) == config.refresh_every - 1
+
+    def batched(fn):
         for _ in range(chain_axes):
             fn = jax.vmap(fn)
-        return fn(s)
+        return fn
 
-    return jax.lax.cond((t % config.refresh_every) == config.refresh_every - 1, do, lambda s: s, states)
+    if config.prune:  # pruning rewrites boards
+        return jax.lax.cond(due, batched(lambda x: bb.prune_and_refresh(problem, x, config)), lambda s: s, states)
+    # Only the caches go through the cond: a branch passing whole boards through copies them.
+    fresh = lambda s: (lambda r: (r.cause_sums, r.log_joint))(bb.refresh(problem, s))
+    sums, lj = jax.lax.cond(due, lambda: batched(fresh)(states), lambda: (states.cause_sums, states.log_joint))
+    return eqx.tree_at(lambda s: (s.cause_sums, s.log_joint), states, (sums, lj))
 
 
 def _accumulate(stats: MoveStats, info: bb.MoveInfo) -> MoveStats:
