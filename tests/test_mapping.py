@@ -166,35 +166,34 @@ def test_cli_map_end_to_end_small(tmp_path):
 
 def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     # In float32 (as maps run) a report inside a leg's square once gave NaN gradients,
-    # and BFGS then never left the starting poses.
+    # and BFGS then never left the starting poses. Everything is cast to float32 here
+    # (the suite runs with x64 enabled; toggling it within one process is unsafe).
     from tactile_bb.geometry import rect_corners
     from tactile_bb.mapping import polish_tables
     from tactile_bb.models import Board, Shapelets, log_joint
     from tactile_bb.params import ModelParams
 
-    with jax.enable_x64(False):
-        params = ModelParams.paper()
-        true_pose = np.array([0.0, 0.0, 0.3])
-        corners = np.asarray(rect_corners(jnp.asarray(true_pose, jnp.float32), float(params.table_width),
-                                          float(params.table_breadth)))
-        half = float(params.leg_width) / 2
-        # Two reports on leg sides and one just inside the first leg.
-        normal = true_pose[2]
-        rows = [(*(corners[0] + half * np.array([math.cos(normal), math.sin(normal)])), normal),
-                (*(corners[1] + half * np.array([math.cos(normal + math.pi / 2), math.sin(normal + math.pi / 2)])),
-                 normal + math.pi / 2),
-                (*(corners[0] + 0.3 * half * np.array([math.cos(normal), math.sin(normal)])), normal)]
-        shapelets = Shapelets.from_list(rows)
-        start = true_pose + np.array([0.08, -0.06, 0.05])
-        start_corners = np.asarray(rect_corners(jnp.asarray(start, jnp.float32), float(params.table_width),
-                                                float(params.table_breadth)))
-        board = Board.from_lists([tuple(start)], [(*start_corners[c], start[2], 0, c) for c in range(2)],
-                                 max_tables=2, max_legs=4, params=params)
-        batch = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)
-        polished = jax.tree.map(lambda x: x[0], polish_tables(params, batch(board), batch(shapelets)))
-        assert board.table_pose.dtype == jnp.float32
-        before = float(log_joint(params, board, shapelets))
-        after = float(log_joint(params, polished, shapelets))
-        assert np.isfinite(after) and after > before + 1.0
-        moved = np.abs(np.asarray(polished.table_pose[0]) - start)
-        assert moved.max() > 1e-3
+    f32 = lambda tree: jax.tree.map(
+        lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
+    params = f32(ModelParams.paper())
+    width, breadth, half = float(params.table_width), float(params.table_breadth), float(params.leg_width) / 2
+    true_pose = np.array([0.0, 0.0, 0.3])
+    corners = np.asarray(rect_corners(jnp.asarray(true_pose), width, breadth))
+    normal = true_pose[2]
+    # Two reports on leg sides and one just inside the first leg.
+    rows = [(*(corners[0] + half * np.array([math.cos(normal), math.sin(normal)])), normal),
+            (*(corners[1] + half * np.array([math.cos(normal + math.pi / 2), math.sin(normal + math.pi / 2)])),
+             normal + math.pi / 2),
+            (*(corners[0] + 0.3 * half * np.array([math.cos(normal), math.sin(normal)])), normal)]
+    shapelets = f32(Shapelets.from_list(rows))
+    start = true_pose + np.array([0.08, -0.06, 0.05])
+    start_corners = np.asarray(rect_corners(jnp.asarray(start), width, breadth))
+    board = f32(Board.from_lists([tuple(start)], [(*start_corners[c], start[2], 0, c) for c in range(2)],
+                                 max_tables=2, max_legs=4, params=params))
+    assert board.table_pose.dtype == jnp.float32 and shapelets.xy.dtype == jnp.float32
+    batch = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)
+    polished = jax.tree.map(lambda x: x[0], polish_tables(params, batch(board), batch(shapelets)))
+    before = float(log_joint(params, board, shapelets))
+    after = float(log_joint(params, polished, shapelets))
+    assert np.isfinite(after) and after > before + 1.0
+    assert np.abs(np.asarray(polished.table_pose[0]) - start).max() > 1e-3
