@@ -16,12 +16,16 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # numpy: importing must not start JAX
 
 
-def wrap_angle(angle: ArrayLike, period: float = 2 * jnp.pi) -> Float[Array, "..."]:
-    """Wrap ``angle`` into ``[-period/2, period/2)`` (a square repeats every pi/2)."""
-    angle = jnp.asarray(angle)
+def wrap_angle(angle: ArrayLike, period: float = 2 * jnp.pi) -> Float[ArrayLike, "..."]:
+    """Wrap ``angle`` into ``[-period/2, period/2)`` (a square repeats every pi/2).
+
+    A NumPy array gives a NumPy array: host-side code (scoring) would otherwise run
+    eager JAX ops, which compile anew for every new shape."""
+    xp = np if isinstance(angle, (np.ndarray, np.generic)) else jnp
+    angle = xp.asarray(angle)
     # floor, not mod: XLA's floating remainder is several times dearer.
     shifted = angle + period / 2
-    return shifted - period * jnp.floor(shifted / period) - period / 2
+    return shifted - period * xp.floor(shifted / period) - period / 2
 
 
 def rotation(theta: ArrayLike) -> Float[Array, "... 2 2"]:

@@ -7,15 +7,12 @@ import math
 
 import numpy as np
 
+from tactile_bb.geometry import wrap_angle
 
 
 def heading_error(a, b) -> np.ndarray:
-    """Heading difference modulo a table's half-turn symmetry (rad, in [0, pi/2]).
-
-    NumPy, not ``geometry.wrap_angle``: eager JAX ops compile once per new shape, and
-    every run brings new numbers of predictions."""
-    shifted = np.asarray(a, float) - np.asarray(b, float) + math.pi / 2
-    return np.abs(shifted - math.pi * np.floor(shifted / math.pi) - math.pi / 2)
+    """Heading difference modulo a table's half-turn symmetry (rad, in [0, pi/2])."""
+    return np.abs(wrap_angle(np.asarray(a, float) - np.asarray(b, float), math.pi))
 
 
 def match_tables(predicted, truth, max_distance: float, max_angle: float) -> np.ndarray:

@@ -196,10 +196,6 @@ def _accept(key, log_ratio_q, delta, beta, valid, config: SamplerConfig):
     return valid & jnp.isfinite(delta) & (log_u < log_alpha)
 
 
-def _select(accept, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
-
-
 class Verdict(eqx.Module):
     """What one move writes into its chain, decided but not yet applied: at most one
     leg row and one table row (slot = capacity: no write), the leg-parent columns and

@@ -7,8 +7,6 @@ finite candidate set (a test mode that makes the state space enumerable).
 
 from __future__ import annotations
 
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -71,45 +69,21 @@ def _matches(pose, candidates):
     return gap < _MATCH_TOL
 
 
-def prefix_sum(x: Array) -> Array:
-    """Inclusive cumulative sum of a 1-D array, in two levels (blocks of about sqrt(N)).
-
-    XLA lowers ``cumsum`` to a windowed reduction whose work grows as N**2 on GPUs,
-    which made a 256-way draw the dearest step of a table birth there."""
-    n = x.shape[0]
-    block = int(round(math.sqrt(n)))
-    if block < 4:
-        return jnp.cumsum(x)
-    rows = jnp.pad(x, (0, (-n) % block)).reshape(-1, block)
-    inner = jnp.cumsum(rows, -1)
-    offset = jnp.cumsum(inner[:, -1]) - inner[:, -1]
-    return (inner + offset[:, None]).reshape(-1)[:n]
-
-
 def choose(key: PRNGKeyArray, mask: Bool[Array, " N"]) -> tuple[Int[Array, ""], Int[Array, ""]]:
     """Uniform index among ``mask``'s true entries (0 if none), and how many there are.
 
     One random integer and a cumulative count: Gumbel noise over the whole mask would
     cost a random draw per slot."""
-    rank = prefix_sum(mask.astype(int))  # the default integer type, as cumsum of a mask gives
+    rank = jnp.cumsum(mask)
     count = rank[-1]
     pick = jax.random.randint(key, (), 0, jnp.maximum(count, 1))
-    # rank is non-decreasing: the first entry whose rank exceeds pick has index #(rank <= pick).
-    return jnp.where(count > 0, jnp.sum(rank <= pick), 0).astype(jnp.int32), count
-
-
-def first_true(mask: Bool[Array, " N"], size: int) -> Int[Array, " size"]:
-    """Indices of the first ``size`` true entries of ``mask`` in order, 0 past the last
-    (``jnp.nonzero(mask, size=size, fill_value=0)`` without its scatter)."""
-    rank = prefix_sum(mask.astype(int))  # the default integer type, as cumsum of a mask gives
-    index = jnp.sum(rank[None, :] <= jnp.arange(size)[:, None], -1)
-    return jnp.where(jnp.arange(size) < rank[-1], index, 0).astype(jnp.int32)
+    return jnp.argmax(rank > pick).astype(jnp.int32), count
 
 
 def categorical(key: PRNGKeyArray, log_p: Float[Array, " N"]) -> Int[Array, ""]:
     """An index drawn with probabilities ``exp(log_p)`` (normalised or not), by inverting
     the cumulative sum with one uniform draw."""
-    cdf = prefix_sum(jnp.exp(log_p - jnp.max(log_p)))
+    cdf = jnp.cumsum(jnp.exp(log_p - jnp.max(log_p)))
     u = jax.random.uniform(key, (), cdf.dtype) * cdf[-1]
     return jnp.minimum(jnp.sum(cdf <= u), log_p.shape[0] - 1).astype(jnp.int32)
 
@@ -292,7 +266,7 @@ def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales
     one only (``"cells"``, exact where `cells_apply`)."""
     K = min(scales.max_partners, board.max_legs)
     n_orphans = jnp.sum(orphan)
-    slots = first_true(orphan, K)  # the orphans, in slot order
+    slots = jnp.nonzero(orphan, size=K, fill_value=0)[0].astype(jnp.int32)  # the orphans, in slot order
     present = jnp.arange(K) < n_orphans
     pose = board.leg_pose[slots]  # [K, 3]
     # x and y kept as separate arrays: a trailing axis of 2 vectorises badly on CPUs.

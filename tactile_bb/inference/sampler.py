@@ -69,6 +69,13 @@ def sanitise(board: Board) -> Board:
                        (jnp.where(stale, -1, board.leg_parent), jnp.where(stale, -1, board.leg_corner)))
 
 
+def _over_chains(fn, chain_axes: int):
+    """``fn`` vmapped over ``chain_axes`` leading axes."""
+    for _ in range(chain_axes):
+        fn = jax.vmap(fn)
+    return fn
+
+
 def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Problem, betas, config: bb.SamplerConfig,
                     chain_axes: int = 1, move_key: PRNGKeyArray | None = None):
     """One move for every chain; ``states`` and ``betas`` carry ``chain_axes`` leading axes.
@@ -83,10 +90,7 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
     batch_shape = betas.shape
     keys = jax.random.split(k_chains, int(np.prod(batch_shape))).reshape(batch_shape + k_chains.shape)
 
-    def batched(fn):
-        for _ in range(chain_axes):
-            fn = jax.vmap(fn)
-        return fn
+    batched = lambda fn: _over_chains(fn, chain_axes)
 
     def branch(proposer):
         return lambda: batched(lambda k, s, b: proposer(k, s, problem, b, config))(keys, states, betas)
@@ -101,17 +105,17 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
 def _maintain(t, states, problem, config, chain_axes):
     """Periodic exact refresh of the caches (and the paper's pruning)."""
     due = (t % config.refresh_every) == config.refresh_every - 1
-
-    def batched(fn):
-        for _ in range(chain_axes):
-            fn = jax.vmap(fn)
-        return fn
-
     if config.prune:  # pruning rewrites boards
-        return jax.lax.cond(due, batched(lambda x: bb.prune_and_refresh(problem, x, config)), lambda s: s, states)
+        prune = _over_chains(lambda x: bb.prune_and_refresh(problem, x, config), chain_axes)
+        return jax.lax.cond(due, prune, lambda s: s, states)
+
     # Only the caches go through the cond: a branch passing whole boards through copies them.
-    fresh = lambda s: (lambda r: (r.cause_sums, r.log_joint))(bb.refresh(problem, s))
-    sums, lj = jax.lax.cond(due, lambda: batched(fresh)(states), lambda: (states.cause_sums, states.log_joint))
+    def fresh(state):
+        state = bb.refresh(problem, state)
+        return state.cause_sums, state.log_joint
+
+    sums, lj = jax.lax.cond(due, lambda: _over_chains(fresh, chain_axes)(states),
+                            lambda: (states.cause_sums, states.log_joint))
     return eqx.tree_at(lambda s: (s.cause_sums, s.log_joint), states, (sums, lj))
 
 
