@@ -56,7 +56,7 @@ def rect_corners(
     """World coordinates of the four corners of a ``width`` x ``breadth`` rectangle."""
     pose = jnp.asarray(pose)
     half = jnp.stack([jnp.asarray(width), jnp.asarray(breadth)]) / 2
-    local = CORNER_SIGNS * half
+    local = jnp.asarray(CORNER_SIGNS, half.dtype) * half  # a NumPy float64 constant would promote float32
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     x = pose[0] + c * local[:, 0] - s * local[:, 1]
     y = pose[1] + s * local[:, 0] + c * local[:, 1]

@@ -99,6 +99,34 @@ def test_cached_log_joint_does_not_drift():
     assert np.all(np.asarray(raw.board.num_legs) > 0)  # the run did change the boards
 
 
+def test_caches_drift_little_in_float32_between_refreshes():
+    # The default refresh period rests on this: in float32 (as GPU runs go), the
+    # incrementally updated caches stay within 1e-3 nats of a full recomputation over
+    # twice that period. Cast rather than toggle x64 (unsafe within one process).
+    from tactile_bb.models.synthetic import random_scene
+    f32 = lambda tree: jax.tree.map(
+        lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
+    board, shapelets = random_scene(np.random.default_rng(1), num_tables=3, num_orphans=2,
+                                   max_tables=16, max_legs=64, capacity=7)
+    params, board, shapelets = f32(P), f32(board), f32(shapelets)
+    problem = f32(Problem.around(params, shapelets))
+    config = SamplerConfig(refresh_every=10**6)
+    num_chains, num_steps = 32, 2 * SamplerConfig().refresh_every
+    states = tbb.inference.init_states(problem, board, (num_chains,), config)
+    betas = jnp.ones(num_chains, jnp.float32)
+    run = jax.jit(lambda s, k: jax.lax.scan(
+        lambda s, kk: (tbb.inference.blackboard_step(kk, s, problem, betas, config)[0], None), s,
+        jax.random.split(k, num_steps))[0])
+    final = run(states, jax.random.key(2))
+    assert final.log_joint.dtype == jnp.float32
+    exact = jax.vmap(lambda b: tbb.log_joint(params, b, shapelets))(final.board)
+    sums = jax.vmap(lambda b: tbb.shapelet_cause_sums(params, b, shapelets))(final.board)
+    assert np.all(np.isfinite(np.asarray(exact)))
+    assert np.abs(np.asarray(final.log_joint) - np.asarray(exact)).max() < 1e-3
+    assert np.abs(np.log(np.asarray(final.cause_sums) / np.asarray(sums))).max() < 1e-3
+    assert not np.array_equal(np.asarray(final.board.leg_pose), np.asarray(states.board.leg_pose))
+
+
 def test_each_tempering_rung_targets_its_tempered_density():
     """1-D bimodal target: the mass right of zero on each rung matches the exact
     tempered value within 4 Monte Carlo standard errors (ESS from ArviZ)."""
@@ -214,18 +242,20 @@ def test_map_recovers_clean_table_in_95_of_100_seeds():
     assert hits >= 95, hits
 
 
-@pytest.mark.parametrize("table_size", [(6.0, 4.0, 0.5), (3.0, 1.5, 0.5), (2.0, 4.5, 0.5)])
-def test_table_proposal_corner_hits_by_cells_match_every_offset(table_size):
-    # The one-test-per-pair rule must count exactly what comparing each pair with all
-    # 16 corner offsets counts (for table sizes whose offsets lie over 2 radii apart,
-    # where the rule applies), for orphans placed at, near and between corners.
+@pytest.mark.parametrize("table_size", [(6.0, 4.0, 0.5), (3.0, 1.5, 0.5), (2.0, 4.5, 0.5), (1.0, 0.9, 0.5)])
+def test_table_proposal_corner_hits_match_the_geometry(table_size):
+    # The bit-packed count of the table proposal against its definition: for each
+    # orphan j and each table with corner c at j turned by q quarter turns, how many of
+    # that table's other corners have a usable orphan within the radius. Orphans at,
+    # near and between corners; the last size puts offsets within two radii.
     from tactile_bb.geometry import rect_corners
-    from tactile_bb.inference.proposals import filled_by_cells, filled_by_offsets
+    from tactile_bb.inference.proposals import filled_by_offsets, table_means
 
     rng = np.random.default_rng(0)
     size = jnp.asarray(table_size)
     radius = 0.6
-    for trial in range(40):
+    corners_of = jax.jit(jax.vmap(lambda p: rect_corners(p, table_size[0], table_size[1])))
+    for trial in range(20):
         pose = np.array([0.0, 0.0, rng.uniform(-math.pi, math.pi)])
         corners = np.asarray(rect_corners(jnp.asarray(pose), table_size[0], table_size[1]))
         near = corners[rng.integers(0, 4, 10)] + rng.normal(0, 0.4, (10, 2))  # some inside the radius, some not
@@ -234,7 +264,16 @@ def test_table_proposal_corner_hits_by_cells_match_every_offset(table_size):
         dx, dy = points[None, :, 0] - points[:, None, 0], points[None, :, 1] - points[:, None, 1]
         c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
         local_x, local_y = jnp.asarray(c * dx + s * dy), jnp.asarray(c * dy - s * dx)
-        usable = jnp.asarray((rng.uniform(size=(16, 16)) < 0.9) & ~np.eye(16, dtype=bool))
-        expected = np.asarray(filled_by_offsets(local_x, local_y, usable, size, radius))
+        usable = (rng.uniform(size=(16, 16)) < 0.9) & ~np.eye(16, dtype=bool)
+        legs = jnp.asarray(np.concatenate([points, heading[:, None]], -1))
+        tables = np.asarray(corners_of(table_means(legs, size).reshape(-1, 3))).reshape(16, 4, 4, 4, 2)  # [j, c, q, c', 2]
+        expected = np.zeros((16, 4, 4))
+        for j in range(16):
+            for corner in range(4):
+                for quarter in range(4):
+                    others = tables[j, corner, quarter]
+                    gaps = np.linalg.norm(points[None, :, :] - others[:, None, :], axis=-1) < radius  # [c', i]
+                    expected[j, corner, quarter] = sum(np.any(gaps[c2] & usable[j]) for c2 in range(4) if c2 != corner)
         assert expected.sum() > 0
-        np.testing.assert_array_equal(np.asarray(filled_by_cells(local_x, local_y, usable, size, radius)), expected)
+        np.testing.assert_array_equal(np.asarray(filled_by_offsets(local_x, local_y, jnp.asarray(usable), size, radius)),
+                                      expected)

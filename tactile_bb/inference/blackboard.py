@@ -48,7 +48,11 @@ class SamplerConfig(eqx.Module):
     move_probs: tuple[float | int, ...] = eqx.field(static=True, default=(0.2, 0.15, 0.15, 0.1, 0.25, 0.15))
     adopt_radius: float = eqx.field(static=True, default=0.6)
     scales: Q.ProposalScales = eqx.field(static=True, default=Q.ProposalScales())
-    refresh_every: int = eqx.field(static=True, default=50)
+    # Steps between exact recomputations of the cached shapelet sums and log-joint
+    # (with `prune`, the paper's pruning runs at the same period). In float32 the caches
+    # drifted by at most 3e-4 nats in 4000 unrefreshed steps, so the refresh, a full
+    # log-joint per chain, is rare.
+    refresh_every: int = eqx.field(static=True, default=500)
     prune: bool = eqx.field(static=True, default=False)
     support: Literal["linked", "full"] = eqx.field(static=True, default="linked")
     link_delta: float = eqx.field(static=True, default=9.0)
@@ -79,6 +83,7 @@ class SamplerConfig(eqx.Module):
         # Deaths live inside the birth/death pairs: split them over the three pairs.
         probs = (0.2 + hyp * death / 3, hyp * (child + death / 3), hyp * (parent + death / 3), hyp * reparent, 0.12, 0.08)
         total = sum(probs)
+        kw.setdefault("refresh_every", 50)  # the pruning period
         return cls(acceptance="paper", move_probs=tuple(p / total for p in probs), prune=True, support="full", **kw)
 
 
@@ -306,26 +311,21 @@ def _new_leg(params, pose, parent, corner, active=True):
 # ------------------------------------------------------------------ kernels
 def propose_leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
     """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death."""
+    # The birth/death direction is drawn per chain, so under vmap a `cond` on it would
+    # run both sides: the direction selects the inputs of one computation instead.
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params, sh = state.board, problem.params, problem.shapelets
     orphans = _orphans(board)
-    log_q = lambda pose: Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain,
-                                            problem.leg_candidates)
-
-    def birth_side():
-        free, full = _first_free(board.leg_active)
-        pose = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
-        ratio = -jnp.log(jnp.sum(orphans) + 1.0) - log_q(pose)
-        return free, _new_leg(params, pose, -1, -1, True), ratio, ~full, full
-
-    def death_side():
-        victim, count = Q.choose(k_pick, orphans)
-        dead_pose = board.leg_pose[victim]
-        ratio = log_q(dead_pose) + jnp.log(jnp.maximum(count, 1))
-        return victim, _new_leg(params, dead_pose, -1, -1, False), ratio, count > 0, jnp.asarray(False)
-
-    j, row, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
-    return _leg_move(k_acc, state, problem, beta, config, j, row, ratio, valid, 0, overflow=overflow)
+    birth = jax.random.bernoulli(k_dir)
+    free, full = _first_free(board.leg_active)
+    victim, count = Q.choose(k_pick, orphans)  # count: the orphans, before a birth or a death
+    born = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
+    pose = jnp.where(birth, born, board.leg_pose[victim])
+    log_q = Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
+    ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
+    valid = jnp.where(birth, ~full, count > 0)
+    return _leg_move(k_acc, state, problem, beta, config, jnp.where(birth, free, victim),
+                     _new_leg(params, pose, -1, -1, birth), ratio, valid, 0, overflow=birth & full)
 
 
 def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
@@ -337,26 +337,21 @@ def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, co
     parented = board.leg_active & ~_orphans(board)
     n_tables = jnp.sum(board.table_active)
     log_pick = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)  # a table, then a corner
-
-    def birth_side():
-        k, _ = Q.choose(k_table, board.table_active)
-        corner = jax.random.randint(k_corner, (), 0, 4)
-        mean = Q.child_leg_mean(board.table_pose[k], board.table_size[k], corner)
-        pose = Q.sample_child_leg(k_pose, mean, config.scales, discrete)
-        free, full = _first_free(board.leg_active)
-        ratio = -jnp.log(jnp.sum(parented) + 1.0) - log_pick - Q.log_q_child_leg(pose, mean, config.scales, discrete)
-        return free, _new_leg(params, pose, k, corner, True), ratio, (n_tables > 0) & ~full, full & (n_tables > 0)
-
-    def death_side():
-        victim, count = Q.choose(k_pick, parented)
-        vk, vc = board.leg_parent[victim], board.leg_corner[victim]
-        vmean = Q.child_leg_mean(board.table_pose[jnp.clip(vk, 0)], board.table_size[jnp.clip(vk, 0)], jnp.clip(vc, 0, 3))
-        ratio = (log_pick + Q.log_q_child_leg(board.leg_pose[victim], vmean, config.scales, discrete)
-                 + jnp.log(jnp.maximum(count, 1)))
-        return victim, _new_leg(params, board.leg_pose[victim], vk, vc, False), ratio, count > 0, jnp.asarray(False)
-
-    j, row, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
-    return _leg_move(k_acc, state, problem, beta, config, j, row, ratio, valid, 1, overflow=overflow)
+    birth = jax.random.bernoulli(k_dir)  # selects inputs, as in `propose_leg_birth_death`
+    free, full = _first_free(board.leg_active)
+    born_parent, _ = Q.choose(k_table, board.table_active)
+    born_corner = jax.random.randint(k_corner, (), 0, 4)
+    victim, count = Q.choose(k_pick, parented)  # count: the parented legs, before either side
+    parent = jnp.where(birth, born_parent, board.leg_parent[victim])
+    corner = jnp.where(birth, born_corner, board.leg_corner[victim])
+    mean = Q.child_leg_mean(board.table_pose[jnp.clip(parent, 0)], board.table_size[jnp.clip(parent, 0)],
+                            jnp.clip(corner, 0, 3))
+    pose = jnp.where(birth, Q.sample_child_leg(k_pose, mean, config.scales, discrete), board.leg_pose[victim])
+    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete)
+    ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_pick - log_q, log_pick + log_q + jnp.log(jnp.maximum(count, 1.0)))
+    valid = jnp.where(birth, (n_tables > 0) & ~full, count > 0)
+    return _leg_move(k_acc, state, problem, beta, config, jnp.where(birth, free, victim),
+                     _new_leg(params, pose, parent, corner, birth), ratio, valid, 1, overflow=birth & full & (n_tables > 0))
 
 
 def adoption(board: Board, table_pose, table_size, k, orphans, radius):
@@ -374,52 +369,40 @@ def propose_table_birth_death(key, state: ChainState, problem: Problem, beta, co
     """An orphan leg proposes a table with itself at a corner, Q(pa(L) | L); the new
     table adopts nearby orphans by rule A. Paired with a table's death, which orphans
     its legs (and is impossible unless A would re-adopt exactly them)."""
-    # The corner-count rule is picked here, outside the per-chain direction below: a
-    # cond nested in a batched cond would run both of its branches. The model's
-    # table size is shared by the chains, so this one stays a branch.
-    size = problem.params.table_size.astype(state.board.table_pose.dtype)
-    return jax.lax.cond(Q.cells_apply(size, config.scales),
-                        lambda: _table_birth_death(key, state, problem, beta, config, "cells"),
-                        lambda: _table_birth_death(key, state, problem, beta, config, "offsets"))
-
-
-def _table_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig, rule: str):
+    # Birth and death share one pass over the orphan pairs: under vmap a per-chain
+    # `cond` runs both sides, and the pair weights are most of this move's cost. The
+    # direction only selects the inputs (which orphans, which pose, which slot).
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params = state.board, problem.params
     size = params.table_size.astype(board.table_pose.dtype)
     orphans = _orphans(board)
     n_tables = jnp.sum(board.table_active)
-
-    def birth_side():
-        free, full = _first_free(board.table_active)
-        components = Q.table_components(board, orphans, size, config.scales, rule)
-        pose = Q.sample_table(k_pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
-        parent, corner, _ = adoption(board, pose, size, free, orphans, config.adopt_radius)
-        log_q = Q.log_q_table(pose, board, components, size, config.scales, problem.domain, problem.table_candidates)
-        row = TableRow(pose, size, jnp.zeros((), pose.dtype), jnp.asarray(True))
-        return free, row, parent, corner, -jnp.log(n_tables + 1.0) - log_q, ~full, full
-
-    def death_side():
-        # Orphan the children, then check that A would take exactly them back.
-        k, count = Q.choose(k_pick, board.table_active)
-        children = board.leg_active & (board.leg_parent == k)
-        parent = jnp.where(children, -1, board.leg_parent)
-        corner = jnp.where(children, -1, board.leg_corner)
-        after = eqx.tree_at(lambda b: (b.table_active, b.leg_parent, b.leg_corner), board,
-                            (board.table_active.at[k].set(False), parent, corner))
-        after_orphans = _orphans(after)
-        # The reverse is a birth, which makes tables of the model's size only.
-        r_parent, r_corner, _ = adoption(after, board.table_pose[k], size, k, after_orphans, config.adopt_radius)
-        reversible = (jnp.all((r_parent == board.leg_parent) & (jnp.where(children, r_corner == board.leg_corner, True)))
-                      & jnp.all(board.table_size[k] == size))
-        components = Q.table_components(after, after_orphans, size, config.scales, rule)
-        log_q_rev = Q.log_q_table(board.table_pose[k], after, components, size, config.scales,
-                                  problem.domain, problem.table_candidates)
-        row = TableRow(board.table_pose[k], board.table_size[k], jnp.zeros((), size.dtype), jnp.asarray(False))
-        return k, row, parent, corner, log_q_rev + jnp.log(jnp.maximum(count, 1.0)), (count > 0) & reversible, jnp.asarray(False)
-
-    slot, row, parent, corner, ratio, valid, overflow = jax.lax.cond(jax.random.bernoulli(k_dir), birth_side, death_side)
-    return _table_move(k_acc, state, problem, beta, config, slot, row, parent, corner, ratio, valid, 2, overflow=overflow)
+    birth = jax.random.bernoulli(k_dir)
+    free, full = _first_free(board.table_active)
+    victim, count = Q.choose(k_pick, board.table_active)
+    # A death orphans the victim's children; the board before a birth is the board
+    # after the death, so both sides weigh the same orphans by the same rule.
+    children = ~birth & board.leg_active & (board.leg_parent == victim)
+    before_parent = jnp.where(children, -1, board.leg_parent)
+    before_corner = jnp.where(children, -1, board.leg_corner)
+    before_orphans = orphans | children
+    before = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board, (before_parent, before_corner))
+    components = Q.table_components(before, before_orphans, size, config.scales)
+    born = Q.sample_table(k_pose, before, components, size, config.scales, problem.domain, problem.table_candidates)
+    slot = jnp.where(birth, free, victim)
+    pose = jnp.where(birth, born, board.table_pose[victim])
+    log_q = Q.log_q_table(pose, before, components, size, config.scales, problem.domain, problem.table_candidates)
+    # Rule A from the board without the table: a birth's adoption, or the check that a
+    # death is reversible (A takes exactly the victim's children back).
+    parent, corner, _ = adoption(before, pose, size, slot, before_orphans, config.adopt_radius)
+    # The reverse of a death is a birth, which makes tables of the model's size only.
+    reversible = (jnp.all((parent == board.leg_parent) & jnp.where(children, corner == board.leg_corner, True))
+                  & jnp.all(board.table_size[victim] == size))
+    ratio = jnp.where(birth, -jnp.log(n_tables + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
+    valid = jnp.where(birth, ~full, (count > 0) & reversible)
+    row = TableRow(pose, jnp.where(birth, size, board.table_size[victim]), jnp.zeros((), pose.dtype), birth)
+    return _table_move(k_acc, state, problem, beta, config, slot, row, jnp.where(birth, parent, before_parent),
+                       jnp.where(birth, corner, before_corner), ratio, valid, 2, overflow=birth & full)
 
 
 def propose_reparent(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):

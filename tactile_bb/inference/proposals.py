@@ -49,7 +49,7 @@ def _log_uniform(pose, domain):
 
 
 def _sample_uniform(key, domain):
-    u = jax.random.uniform(key, (3,))
+    u = jax.random.uniform(key, (3,), domain.dtype)
     return jnp.stack([domain[0] + u[0] * (domain[1] - domain[0]), domain[2] + u[1] * (domain[3] - domain[2]),
                       (2 * u[2] - 1) * jnp.pi])
 
@@ -105,7 +105,8 @@ def sample_orphan_leg(key, shapelets, leg_width, scales: ProposalScales, domain,
         return leg_candidates[idx]
     s, _ = choose(k_pick, shapelets.mask)
     mean = shapelet_leg_means(shapelets, leg_width)[s]
-    noise = jax.random.normal(k_noise, (3,)) * jnp.array([scales.birth_xy, scales.birth_xy, scales.birth_theta])
+    dtype = shapelets.xy.dtype  # draws in the problem's precision, whatever x64 says
+    noise = jax.random.normal(k_noise, (3,), dtype) * jnp.array([scales.birth_xy, scales.birth_xy, scales.birth_theta], dtype)
     use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~jnp.any(shapelets.mask)
     return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), _wrap_pose(mean + noise))
 
@@ -137,7 +138,7 @@ def sample_child_leg(key, mean, scales: ProposalScales, discrete: bool):
     """Pose of a leg proposed by its table at a corner, Q(ch(T) | T)."""
     if discrete:
         return _wrap_pose(mean)
-    noise = jax.random.normal(key, (3,)) * jnp.array([scales.child_xy, scales.child_xy, scales.child_theta])
+    noise = jax.random.normal(key, (3,), mean.dtype) * jnp.array([scales.child_xy, scales.child_xy, scales.child_theta], mean.dtype)
     return _wrap_pose(mean + noise)
 
 
@@ -155,7 +156,7 @@ def table_means(leg_pose: Float[Array, "M 3"], table_size: Float[Array, "3"]) ->
     """Table poses putting corner c at each leg, turned by q quarter turns: [leg, c, q]."""
     quarter = jnp.arange(4) * (jnp.pi / 2)
     theta = wrap_angle(leg_pose[:, None, 2] + quarter[None, :])  # [M, 4q]
-    offset = CORNER_SIGNS * table_size[:2] / 2  # [4c, 2]
+    offset = jnp.asarray(CORNER_SIGNS, table_size.dtype) * table_size[:2] / 2  # [4c, 2]
     rotated = jnp.einsum("mqij,cj->mcqi", rotation(theta), offset)  # [M, 4c, 4q, 2]
     centre = leg_pose[:, None, None, :2] - rotated
     return jnp.concatenate([centre, jnp.broadcast_to(theta[:, None, :, None], centre.shape[:-1] + (1,))], -1)
@@ -197,20 +198,9 @@ _OFFSET_COEFFS, _OFFSET_INDEX = _corner_offset_table()
 _OFFSET_USES = np.stack([np.sum(_OFFSET_INDEX == u, -1).reshape(-1) for u in range(len(_OFFSET_COEFFS))])
 
 
-def _offset_cells():
-    """Each offset's coordinates as indices into (-w, -b, 0, b, w): a quarter-turned
-    corner offset has x and y each one of these. Returns the offset of every
-    (x, y) cell (-1 where none: (0, 0), (+-w, +-w), (+-b, +-b)) and, per component
-    (c, q), the bit mask of the offsets of its other three corners."""
-    position = {(-1, 0): 0, (0, -1): 1, (0, 0): 2, (0, 1): 3, (1, 0): 4}
-    cell = np.full(25, -1)
-    for u, a in enumerate(_OFFSET_COEFFS):
-        cell[position[tuple(a[0])] * 5 + position[tuple(a[1])]] = u
-    masks = (_OFFSET_USES.astype(np.int64) << np.arange(len(_OFFSET_COEFFS))[:, None]).sum(0)
-    return cell, masks.astype(np.int32)
-
-
-_CELL_OFFSET, _COMPONENT_MASKS = _offset_cells()
+assert _OFFSET_USES.max() == 1  # a component's other corners sit at distinct offsets: bits count them
+# _COMPONENT_MASKS[c * 4 + q]: the bit mask of the offsets of component (c, q)'s other corners.
+_COMPONENT_MASKS = (_OFFSET_USES.astype(np.int64) << np.arange(len(_OFFSET_COEFFS))[:, None]).sum(0).astype(np.int32)
 
 
 class TableComponents(eqx.Module):
@@ -228,42 +218,23 @@ class TableComponents(eqx.Module):
 def filled_by_offsets(local_x, local_y, usable, table_size, radius) -> Float[Array, "K 4 4"]:
     """For each orphan j (rows) and component (c, q): how many of the table's other
     corners hold a usable orphan i within ``radius``, orphan i at ``(local_x, local_y)
-    [j, i]`` in j's frame. Every pair against every distinct offset."""
+    [j, i]`` in j's frame. Every pair is compared with every distinct offset; a hit is
+    kept as the offset's bit, OR-reduced over partners and offsets at once, so that
+    the pairwise gaps are never stored (one fused loop), and the bits of each
+    component's corners are counted."""
     K = local_x.shape[0]
     offsets = jnp.einsum("uab,b->ua", jnp.asarray(_OFFSET_COEFFS, table_size.dtype), table_size[:2])  # [U, 2]
     gap = (local_x[..., None] - offsets[:, 0]) ** 2 + (local_y[..., None] - offsets[:, 1]) ** 2  # [j, i, U]
-    hit = jnp.any((gap < radius**2) & usable[..., None], 1)  # [j, U]
-    return (hit.astype(table_size.dtype) @ jnp.asarray(_OFFSET_USES, table_size.dtype)).reshape(K, 4, 4)
-
-
-def filled_by_cells(local_x, local_y, usable, table_size, radius) -> Float[Array, "K 4 4"]:
-    """`filled_by_offsets` when the offsets' coordinates (0, +-b, +-w) lie more than
-    ``2 * radius`` apart: a pair can then only match the offset nearest on each axis,
-    so each pair is tested once and its hit kept as a bit (4x fewer operations)."""
-    K = local_x.shape[0]
-    w, b = table_size[0], table_size[1]
-    values = jnp.stack([-w, -b, jnp.zeros_like(w), b, w])
-    ix = jnp.argmin(jnp.abs(local_x[..., None] - values), -1)
-    iy = jnp.argmin(jnp.abs(local_y[..., None] - values), -1)
-    u = jnp.asarray(_CELL_OFFSET)[ix * 5 + iy]
-    near = (local_x - values[ix]) ** 2 + (local_y - values[iy]) ** 2 < radius**2
-    bits = jnp.where((u >= 0) & near & usable, jnp.left_shift(1, jnp.maximum(u, 0)), 0).astype(jnp.int32)
-    hits = jax.lax.reduce(bits, np.int32(0), jax.lax.bitwise_or, (1,))  # [j]
+    bit = jnp.left_shift(1, jnp.arange(len(_OFFSET_COEFFS), dtype=jnp.int32))
+    bits = jnp.where((gap < radius**2) & usable[..., None], bit, 0)
+    hits = jax.lax.reduce(bits, np.int32(0), jax.lax.bitwise_or, (1, 2))  # [j]
     return jax.lax.population_count(hits[:, None] & jnp.asarray(_COMPONENT_MASKS)).astype(table_size.dtype).reshape(K, 4, 4)
 
 
-def cells_apply(table_size, scales: ProposalScales) -> Bool[Array, ""]:
-    """Whether `filled_by_cells` counts exactly for tables of ``table_size``."""
-    w, b = table_size[0], table_size[1]
-    return (jnp.minimum(w, b) > 2 * scales.corner_radius) & (jnp.abs(w - b) > 2 * scales.corner_radius)
-
-
-def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales,
-                     rule: str = "offsets") -> TableComponents:
+def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales: ProposalScales) -> TableComponents:
     """Hough-like weights: ``corner_boost`` per other corner of the resulting table that
     an orphan already fills, found by comparing every orphan pair in the first one's
-    frame with the 16 distinct corner offsets (``rule="offsets"``), or with the nearest
-    one only (``"cells"``, exact where `cells_apply`)."""
+    frame with the 16 distinct corner offsets."""
     K = min(scales.max_partners, board.max_legs)
     n_orphans = jnp.sum(orphan)
     slots = jnp.nonzero(orphan, size=K, fill_value=0)[0].astype(jnp.int32)  # the orphans, in slot order
@@ -274,8 +245,7 @@ def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales
     c, s = jnp.cos(pose[:, 2])[:, None], jnp.sin(pose[:, 2])[:, None]
     local_x, local_y = c * dx + s * dy, c * dy - s * dx  # in j's frame
     usable = present[None, :] & present[:, None] & ~jnp.eye(K, dtype=bool)
-    count = filled_by_cells if rule == "cells" else filled_by_offsets
-    filled = count(local_x, local_y, usable, table_size, scales.corner_radius)  # [j, c, q]
+    filled = filled_by_offsets(local_x, local_y, usable, table_size, scales.corner_radius)  # [j, c, q]
     log_w = jnp.where(present[:, None, None], scales.corner_boost * filled, -jnp.inf)
     log_p = log_w - jax.nn.logsumexp(jnp.where(jnp.any(present), log_w, 0.0))
     return TableComponents(slots, log_p, (n_orphans > 0) & (n_orphans <= K))
@@ -295,10 +265,10 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
         uniform = table_candidates[jax.random.randint(k_uniform, (), 0, table_candidates.shape[0])]
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
     # Heading first, then the centre that puts the chosen corner on the leg.
-    theta = wrap_angle(mean[2] + scales.table_theta * jax.random.normal(k_noise, ()))
-    offset = jnp.asarray(CORNER_SIGNS)[cq[0]] * table_size[:2] / 2
+    theta = wrap_angle(mean[2] + scales.table_theta * jax.random.normal(k_noise, (), mean.dtype))
+    offset = jnp.asarray(CORNER_SIGNS, table_size.dtype)[cq[0]] * table_size[:2] / 2
     centre = board.leg_pose[j, :2] - rotation(theta) @ offset
-    centre = centre + scales.table_xy * jax.random.normal(jax.random.fold_in(k_noise, 1), (2,))
+    centre = centre + scales.table_xy * jax.random.normal(jax.random.fold_in(k_noise, 1), (2,), mean.dtype)
     return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), jnp.concatenate([centre, theta[None]]))
 
 
@@ -318,7 +288,7 @@ def log_q_table(pose, board: Board, components: TableComponents, table_size, sca
     quarter = jnp.arange(4) * (jnp.pi / 2)
     d_theta = wrap_angle(pose[2] - legs[:, None, 2] - quarter)  # [K, q]
     log_theta = _log_normal(d_theta, 0.0, scales.table_theta)
-    offset = CORNER_SIGNS * table_size[:2] / 2  # [c, 2]
+    offset = jnp.asarray(CORNER_SIGNS, table_size.dtype) * table_size[:2] / 2  # [c, 2]
     rotated = rotation(pose[2]) @ offset.T  # [2, c]
     log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
               + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
@@ -332,5 +302,5 @@ def walk(key, pose, sigma_xy, sigma_theta, candidates=None):
     """Symmetric pose move: a Gaussian step, or a uniform jump among candidates."""
     if candidates is not None:
         return candidates[jax.random.randint(key, (), 0, candidates.shape[0])]
-    step = jax.random.normal(key, (3,)) * jnp.array([sigma_xy, sigma_xy, sigma_theta])
+    step = jax.random.normal(key, (3,), pose.dtype) * jnp.array([sigma_xy, sigma_xy, sigma_theta], pose.dtype)
     return _wrap_pose(pose + step)
