@@ -130,6 +130,21 @@ def bench_sampler(chains, quick):
     yield reference
 
 
+def bench_moves(chains, quick):
+    """Each kernel alone (move weights one-hot) at the largest chain count asked for:
+    where the mixture's time goes."""
+    from tactile_bb.inference import MOVES
+
+    problem, board = sampler_problem()
+    n = max(chains or [1024 if jax.devices()[0].platform == "cpu" else 65536])
+    steps = 100 if quick else 200
+    for m, move in enumerate(MOVES):
+        config = SamplerConfig(move_probs=tuple(float(i == m) for i in range(len(MOVES))))
+        run = jax.jit(lambda k, p, b: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint)
+        t = timed(run, jax.random.key(0), problem, board, repeats=3, min_time=0.0)
+        yield (f"sampler_move_{move}", n, n * steps / t, "proposals/s")
+
+
 def bench_map(quick):
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.sim.arena import paper_arena
@@ -190,6 +205,7 @@ BENCHES = {
     "logdensity": lambda quick: bench_logdensity([1, 64, 1024] if quick else [1, 64, 1024, 8192], quick),
     "sampler": lambda quick, chains=None: bench_sampler(chains or ([1, 64, 1024] if quick else [1, 64, 1024, 8192]
                                            + ([65536] if jax.devices()[0].platform != "cpu" else [])), quick),
+    "moves": bench_moves,
     "map": bench_map,
     "physics": bench_physics,
 }
@@ -244,14 +260,15 @@ def main(argv=None):
     parser.add_argument("--only", choices=sorted(BENCHES), action="append", help="run only these benchmarks")
     parser.add_argument("--quick", action="store_true", help="fewer batches and repeats")
     parser.add_argument("--no-write", action="store_true", help="print only")
-    parser.add_argument("--chains", type=lambda v: [int(x) for x in v.split(",")], help="sampler chain counts, e.g. 8192,65536")
+    parser.add_argument("--chains", type=lambda v: [int(x) for x in v.split(",")],
+                        help="sampler chain counts, e.g. 8192,65536 (moves: the largest)")
     args = parser.parse_args(argv)
     device = device_name()
     date = datetime.date.today().isoformat()
     vers = versions()
     rows = []
-    for name in args.only or list(BENCHES):
-        run_bench = BENCHES[name](args.quick, args.chains) if name == "sampler" else BENCHES[name](args.quick)
+    for name in args.only or [b for b in BENCHES if b != "moves"]:  # the per-move rows on request
+        run_bench = BENCHES[name](args.quick, args.chains) if name in ("sampler", "moves") else BENCHES[name](args.quick)
         for bench, batch, value, unit in run_bench:
             row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
             rows.append(row)
