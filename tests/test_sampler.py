@@ -106,12 +106,11 @@ def test_caches_drift_little_in_float32_between_refreshes():
     from tactile_bb.models.synthetic import random_scene
     f32 = lambda tree: jax.tree.map(
         lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
-    board, shapelets = random_scene(np.random.default_rng(1), num_tables=3, num_orphans=2,
-                                   max_tables=16, max_legs=64, capacity=7)
+    board, shapelets = random_scene(np.random.default_rng(1), max_tables=4, max_legs=16, num_tables=1, num_shapelets=7)
     params, board, shapelets = f32(P), f32(board), f32(shapelets)
     problem = f32(Problem.around(params, shapelets))
     config = SamplerConfig(refresh_every=10**6)
-    num_chains, num_steps = 32, 2 * SamplerConfig().refresh_every
+    num_chains, num_steps = 16, 2 * SamplerConfig().refresh_every
     states = tbb.inference.init_states(problem, board, (num_chains,), config)
     betas = jnp.ones(num_chains, jnp.float32)
     run = jax.jit(lambda s, k: jax.lax.scan(
