@@ -109,6 +109,14 @@ def sampler_problem():
     return Problem.around(params, shapelets), board
 
 
+def sampler_rate(problem, board, num_chains, steps, config, repeats):
+    """Proposals per second of one compiled annealed run at beta = 1."""
+    # Problem and board as arguments, not constants: XLA would constant-fold their
+    # broadcasts over the chains (minutes of compile at 65536 chains).
+    run = jax.jit(lambda k, p, b: _anneal(k, p, b, jnp.ones(steps), num_chains, config, False).states.log_joint)
+    return num_chains * steps / timed(run, jax.random.key(0), problem, board, repeats=repeats, min_time=0.0)
+
+
 def bench_sampler(chains, quick):
     problem, board = sampler_problem()
     # The reference first, on an idle machine: straight after a big JAX run, XLA's
@@ -122,15 +130,12 @@ def bench_sampler(chains, quick):
     for n in chains:
         # Enough steps that every move type is drawn many times; fewer for big batches.
         steps = 200 if (quick or n >= 1024) else 500
-        # Problem and board as arguments, not constants: XLA would constant-fold their
-        # broadcasts over the chains (minutes of compile at 65536 chains).
-        run = jax.jit(lambda k, p, b: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint)
-        t = timed(run, jax.random.key(0), problem, board, repeats=1 if n >= 1024 else 3, min_time=0.0)
-        yield ("sampler_proposals", n, n * steps / t, "proposals/s")
+        rate = sampler_rate(problem, board, n, steps, config, repeats=1 if n >= 1024 else 3)
+        yield ("sampler_proposals", n, rate, "proposals/s")
     yield reference
 
 
-def bench_moves(chains, quick):
+def bench_moves(quick, chains=None):
     """Each kernel alone (move weights one-hot) at the largest chain count asked for:
     where the mixture's time goes."""
     from tactile_bb.inference import MOVES
@@ -140,9 +145,7 @@ def bench_moves(chains, quick):
     steps = 100 if quick else 200
     for m, move in enumerate(MOVES):
         config = SamplerConfig(move_probs=tuple(float(i == m) for i in range(len(MOVES))))
-        run = jax.jit(lambda k, p, b: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint)
-        t = timed(run, jax.random.key(0), problem, board, repeats=3, min_time=0.0)
-        yield (f"sampler_move_{move}", n, n * steps / t, "proposals/s")
+        yield (f"sampler_move_{move}", n, sampler_rate(problem, board, n, steps, config, repeats=3), "proposals/s")
 
 
 def bench_map(quick):

@@ -173,8 +173,7 @@ def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     from tactile_bb.models import Board, Shapelets, log_joint
     from tactile_bb.params import ModelParams
 
-    f32 = lambda tree: jax.tree.map(
-        lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
+    from precision import as_float32 as f32
     params = f32(ModelParams.paper())
     width, breadth, half = float(params.table_width), float(params.table_breadth), float(params.leg_width) / 2
     true_pose = np.array([0.0, 0.0, 0.3])

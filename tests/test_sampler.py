@@ -102,10 +102,10 @@ def test_cached_log_joint_does_not_drift():
 def test_caches_drift_little_in_float32_between_refreshes():
     # The default refresh period rests on this: in float32 (as GPU runs go), the
     # incrementally updated caches stay within 1e-3 nats of a full recomputation over
-    # twice that period. Cast rather than toggle x64 (unsafe within one process).
+    # twice that period. An error of 1e-3 in a log acceptance ratio moves an acceptance
+    # probability by at most 0.1% of itself, far below what any sampler test resolves.
+    from precision import as_float32 as f32
     from tactile_bb.models.synthetic import random_scene
-    f32 = lambda tree: jax.tree.map(
-        lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
     board, shapelets = random_scene(np.random.default_rng(1), max_tables=4, max_legs=16, num_tables=1, num_shapelets=7)
     params, board, shapelets = f32(P), f32(board), f32(shapelets)
     problem = f32(Problem.around(params, shapelets))

@@ -2,8 +2,9 @@
 
 Each kernel is valid alone: a self-reverse move (random walks, re-parenting) or one
 involutive pair of mutually reverse moves (birth/death of orphan legs, of child legs,
-of tables with the legs they adopt) that draws a direction bit, builds that side's
-proposal (under ``vmap`` both sides, selected per chain) and pays one local delta. Kernels follow
+of tables with the legs they adopt) that draws a direction bit, which selects the
+inputs of one proposal computation (a ``cond`` on a per-chain bit would run both sides
+under ``vmap``), and pays one local delta. Kernels follow
 ``kernel(key, state, problem, beta, config) -> (state, MoveInfo)`` for one chain;
 each is ``apply_verdict`` after a proposer that returns the move's ``Verdict`` (the
 rows it writes). The driver vmaps the proposers over chains, applies their verdicts

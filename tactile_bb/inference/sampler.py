@@ -5,8 +5,8 @@ The move type of a step is drawn from a key shared by all chains, so ``lax.switc
 runs one kernel for the whole batch instead of every branch under ``vmap``. Each
 kernel keeps the target alone, so the chains' states stay exact given the shared
 sequence of move types. The direction of a birth/death pair is drawn per chain: a
-shared one would not (a birth alone does not keep the target), so both sides of a
-pair are computed under ``vmap``.
+shared one would not (a birth alone does not keep the target), so the kernels select
+a pair's inputs by it instead of branching.
 """
 
 from __future__ import annotations
