@@ -32,7 +32,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from tactile_bb.geometry import rect_corners
 from tactile_bb.inference import proposals as Q
 from tactile_bb.models import (
-    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, set_leg, set_table,
+    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint,
     shapelet_cause_sums, table_row,
 )
 from tactile_bb.models.logjoint import leg_shapelet_log_terms
@@ -152,14 +152,14 @@ def all_leg_links(problem: Problem, config: "SamplerConfig", board: Board) -> Bo
     return jax.vmap(lambda j: leg_links(problem, config, leg_row(board, j)))(jnp.arange(board.max_legs))
 
 
-def _leg_placed(config, board: Board, links, j):
-    """Leg ``j`` is inactive, a linked orphan, or a child near its corner."""
-    leg = leg_row(board, j)
+def _leg_placed(config, board: Board, leg: LegRow, linked):
+    """``leg`` (of ``board``, which gives its parent) is inactive, a ``linked`` orphan,
+    or a child near its corner."""
     k = jnp.clip(leg.parent, 0)
     has_parent = (leg.parent >= 0) & board.table_active[k]
     corner = rect_corners(board.table_pose[k], board.table_size[k, 0], board.table_size[k, 1])[jnp.clip(leg.corner, 0, 3)]
     near = jnp.linalg.norm(corner - leg.pose[:2]) < config.adopt_radius
-    return ~leg.active | jnp.where(has_parent, near, links[j])
+    return ~leg.active | jnp.where(has_parent, near, linked)
 
 
 def _table_supported(board: Board, links, k):
@@ -174,7 +174,7 @@ def support_ok(problem: Problem, config: "SamplerConfig", board: Board) -> Bool[
     if config.support == "full":
         return jnp.asarray(True)
     links = all_leg_links(problem, config, board)
-    legs_ok = jax.vmap(lambda j: _leg_placed(config, board, links, j))(jnp.arange(board.max_legs))
+    legs_ok = jax.vmap(lambda j: _leg_placed(config, board, leg_row(board, j), links[j]))(jnp.arange(board.max_legs))
     tables_ok = jax.vmap(lambda k: _table_supported(board, links, k))(jnp.arange(board.max_tables))
     return jnp.all(legs_ok) & jnp.all(tables_ok)
 
@@ -222,13 +222,17 @@ class Verdict(eqx.Module):
 
 def apply_verdict(state: ChainState, verdict: Verdict) -> ChainState:
     """``state`` after ``verdict`` (one chain); the MAP is left to ``track_map``."""
-    board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), state.board, (verdict.leg_parent, verdict.leg_corner))
+    board = state.board
     j, row = verdict.leg_slot, verdict.leg
+    # The parent columns arrive whole from the verdict, so the leg row goes into them
+    # by select: scattering into the switch's output buffer would first copy it.
+    slot_j = jnp.arange(board.max_legs) == j
     board = eqx.tree_at(
         lambda b: (b.leg_pose, b.leg_width, b.leg_texture, b.leg_parent, b.leg_corner, b.leg_active), board,
         tuple(column.at[j].set(value, mode="drop") for column, value in (
-            (board.leg_pose, row.pose), (board.leg_width, row.width), (board.leg_texture, row.texture),
-            (board.leg_parent, row.parent), (board.leg_corner, row.corner), (board.leg_active, row.active))))
+            (board.leg_pose, row.pose), (board.leg_width, row.width), (board.leg_texture, row.texture)))
+        + (jnp.where(slot_j, row.parent, verdict.leg_parent), jnp.where(slot_j, row.corner, verdict.leg_corner),
+           board.leg_active.at[j].set(row.active, mode="drop")))
     k, table = verdict.table_slot, verdict.table
     board = eqx.tree_at(
         lambda b: (b.table_pose, b.table_size, b.table_texture, b.table_active), board,
@@ -259,14 +263,19 @@ def track_map(states: ChainState) -> ChainState:
 def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q, valid, move, overflow=False):
     valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta, sums = delta_leg(problem.params, state.board, problem.shapelets, state.cause_sums, j, new_row)
-    new_board = set_leg(state.board, j, new_row)
-    links = state.leg_linked.at[j].set(leg_links(problem, config, new_row))
-    if config.support == "linked":
-        old_parent = state.board.leg_parent[j]
-        valid = valid & _leg_placed(config, new_board, links, j)
-        valid = valid & _table_supported(new_board, links, old_parent) & _table_supported(new_board, links, new_row.parent)
-    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
     board = state.board
+    # The board after the move is only read, so its changed columns are selects that
+    # fuse into their readers: a scattered copy would copy every column of every chain.
+    slot_j = jnp.arange(board.max_legs) == j
+    new_link = leg_links(problem, config, new_row)
+    links = jnp.where(slot_j, new_link, state.leg_linked)
+    if config.support == "linked":
+        new_board = eqx.tree_at(lambda b: (b.leg_active, b.leg_parent), board,
+                                (jnp.where(slot_j, new_row.active, board.leg_active),
+                                 jnp.where(slot_j, new_row.parent, board.leg_parent)))
+        valid = valid & _leg_placed(config, board, new_row, new_link)
+        valid = valid & _table_supported(new_board, links, board.leg_parent[j]) & _table_supported(new_board, links, new_row.parent)
+    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
     verdict = Verdict(
         jnp.where(accept, j, board.max_legs), new_row, jnp.int32(board.max_tables), table_row(board, 0),
         board.leg_parent, board.leg_corner, jnp.where(accept, sums, state.cause_sums),
@@ -277,13 +286,16 @@ def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q
 def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move, overflow=False):
     valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
-    new_board = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), set_table(state.board, k, new_row), (parent, corner))
     if config.support == "linked":
+        # As in `_leg_move`, the board after the move is selects over the columns it changes.
+        board = state.board
+        new_board = eqx.tree_at(lambda b: (b.table_active, b.leg_parent), board,
+                                (jnp.where(jnp.arange(board.max_tables) == k, new_row.active, board.table_active), parent))
         # Only legs of slot k (before or after) can change placement: `_leg_placed`
         # over the board's columns, with the new table's corners computed once.
-        touched = state.board.leg_active & ((state.board.leg_parent == k) | (parent == k))
+        touched = board.leg_active & ((board.leg_parent == k) | (parent == k))
         corners = rect_corners(new_row.pose, new_row.size[0], new_row.size[1])[jnp.clip(corner, 0, 3)]  # [M, 2]
-        near = ((corners[:, 0] - new_board.leg_pose[:, 0]) ** 2 + (corners[:, 1] - new_board.leg_pose[:, 1]) ** 2
+        near = ((corners[:, 0] - board.leg_pose[:, 0]) ** 2 + (corners[:, 1] - board.leg_pose[:, 1]) ** 2
                 < config.adopt_radius**2)
         placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
@@ -420,9 +432,10 @@ def propose_reparent(key, state: ChainState, problem: Problem, beta, config: Sam
     old = leg_row(board, j)
     has_parent = (old.parent >= 0) & board.table_active[jnp.clip(old.parent, 0)]
     current = jnp.where(has_parent, 1 + old.parent * 4 + jnp.clip(old.corner, 0, 3), 0)
-    options = near.at[current].set(True)
+    option_ids = jnp.arange(near.size)
+    options = near | (option_ids == current)
     pick, n_forward = Q.choose(k_new, options)
-    n_reverse = jnp.sum(near.at[pick].set(True))
+    n_reverse = jnp.sum(near | (option_ids == pick))
     parent = jnp.where(pick == 0, -1, (pick - 1) // 4).astype(jnp.int32)
     corner = jnp.where(pick == 0, -1, (pick - 1) % 4).astype(jnp.int32)
     new_row = LegRow(old.pose, old.width, old.texture, parent, corner, old.active)
