@@ -265,7 +265,7 @@ def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q
     delta, sums = delta_leg(problem.params, state.board, problem.shapelets, state.cause_sums, j, new_row)
     board = state.board
     # The board after the move is only read, so its changed columns are selects that
-    # fuse into their readers: a scattered copy would copy every column of every chain.
+    # fuse into their readers: a scatter would first copy the columns of every chain.
     slot_j = jnp.arange(board.max_legs) == j
     new_link = leg_links(problem, config, new_row)
     links = jnp.where(slot_j, new_link, state.leg_linked)
@@ -286,9 +286,9 @@ def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q
 def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move, overflow=False):
     valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
+    board = state.board
     if config.support == "linked":
         # As in `_leg_move`, the board after the move is selects over the columns it changes.
-        board = state.board
         new_board = eqx.tree_at(lambda b: (b.table_active, b.leg_parent), board,
                                 (jnp.where(jnp.arange(board.max_tables) == k, new_row.active, board.table_active), parent))
         # Only legs of slot k (before or after) can change placement: `_leg_placed`
@@ -300,7 +300,6 @@ def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent,
         placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
     accept = _accept(key, log_ratio_q, delta, beta, valid, config)
-    board = state.board
     verdict = Verdict(
         jnp.int32(board.max_legs), leg_row(board, 0), jnp.where(accept, k, board.max_tables), new_row,
         jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner),
