@@ -322,9 +322,8 @@ def _new_leg(params, pose, parent, corner, active=True):
 
 # ------------------------------------------------------------------ kernels
 def propose_leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
-    """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death."""
-    # The birth/death direction is drawn per chain, so under vmap a `cond` on it would
-    # run both sides: the direction selects the inputs of one computation instead.
+    """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death
+    (the direction selects the inputs of one computation: see the module docstring)."""
     k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
     board, params, sh = state.board, problem.params, problem.shapelets
     orphans = _orphans(board)
@@ -349,7 +348,7 @@ def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, co
     parented = board.leg_active & ~_orphans(board)
     n_tables = jnp.sum(board.table_active)
     log_pick = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)  # a table, then a corner
-    birth = jax.random.bernoulli(k_dir)  # selects inputs, as in `propose_leg_birth_death`
+    birth = jax.random.bernoulli(k_dir)  # selects inputs, as in every birth/death pair
     free, full = _first_free(board.leg_active)
     born_parent, _ = Q.choose(k_table, board.table_active)
     born_corner = jax.random.randint(k_corner, (), 0, 4)
