@@ -234,12 +234,12 @@ def write_results(new_rows, device):
     lines = ["# Benchmark results", "", "Written by `python benchmarks/run.py`; every number below was measured by it.", ""]
     for dev in sorted({r["device"] for r in rows}):
         dev_rows = [r for r in rows if r["device"] == dev]
-        first = dev_rows[0]
-        lines += [f"## {dev}", "", f"Measured {first['date']}; versions: "
-                  + ", ".join(f"{k} {v}" for k, v in first["versions"].items()), "",
-                  "| benchmark | batch | value | unit |", "|---|---:|---:|---|"]
+        newest = max(dev_rows, key=lambda r: r["date"])
+        lines += [f"## {dev}", "", f"Versions (newest rows, {newest['date']}): "
+                  + ", ".join(f"{k} {v}" for k, v in newest["versions"].items()), "",
+                  "| benchmark | batch | value | unit | measured |", "|---|---:|---:|---|---|"]
         for r in dev_rows:
-            lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} |")
+            lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} | {r['date']} |")
         by = {(r["name"], r["batch"]): r["value"] for r in dev_rows}
         ratios = []
         for n in (1, 64, 1024, 8192):

@@ -276,3 +276,38 @@ def test_table_proposal_corner_hits_match_the_geometry(table_size):
         assert expected.sum() > 0
         np.testing.assert_array_equal(np.asarray(filled_by_offsets(local_x, local_y, jnp.asarray(usable), size, radius)),
                                       expected)
+
+
+def test_adoption_takes_orphans_near_a_corner_at_their_nearest_corner():
+    # Rule A, computed in the table's frame by quadrant, against per-corner distances.
+    from tactile_bb.geometry import rect_corners
+    from tactile_bb.inference.blackboard import adoption
+    from tactile_bb.models.synthetic import random_scene
+
+    rng = np.random.default_rng(3)
+    board, _ = random_scene(rng, num_tables=0, num_orphans=0, max_tables=4, max_legs=32)
+    radius, k = 0.6, 2
+    for table_size in [(6.0, 4.0), (1.0, 0.9), (2.0, 4.5)]:
+        for trial in range(10):
+            pose = np.array([*rng.uniform(-3, 3, 2), rng.uniform(-math.pi, math.pi)])
+            corners = np.asarray(rect_corners(jnp.asarray(pose), *table_size))
+            points = np.concatenate([corners[rng.integers(0, 4, 24)] + rng.normal(0, 0.5, (24, 2)),
+                                     rng.uniform(-8, 8, (8, 2))])
+            gaps = np.linalg.norm(points[:, None] - corners[None], axis=-1)  # [M, 4]
+            clear = np.abs(np.sort(gaps, -1)[:, 1] - gaps.min(-1)) > 1e-3  # no near-tie of corners
+            clear &= np.abs(gaps.min(-1) - radius) > 1e-3
+            orphans = rng.uniform(size=32) < 0.8
+            parent = np.where(orphans, -1, 0).astype(np.int32)
+            trial_board = eqx.tree_at(
+                lambda b: (b.leg_pose, b.leg_active, b.leg_parent, b.leg_corner), board,
+                (jnp.asarray(np.concatenate([points, np.zeros((32, 1))], -1), board.leg_pose.dtype),
+                 jnp.ones(32, bool), jnp.asarray(parent), jnp.asarray(np.where(orphans, -1, 1).astype(np.int32))))
+            new_parent, new_corner, adopt = adoption(trial_board, jnp.asarray(pose, board.leg_pose.dtype),
+                                                     jnp.asarray(table_size + (0.5,), board.leg_pose.dtype), k,
+                                                     jnp.asarray(orphans), radius)
+            expected = orphans & (gaps.min(-1) < radius)
+            assert expected[clear].any() and (~expected[clear]).any()
+            np.testing.assert_array_equal(np.asarray(adopt)[clear], expected[clear])
+            np.testing.assert_array_equal(np.asarray(new_parent)[clear], np.where(expected, k, parent)[clear])
+            np.testing.assert_array_equal(np.asarray(new_corner)[clear],
+                                          np.where(expected, gaps.argmin(-1), np.where(orphans, -1, 1))[clear])

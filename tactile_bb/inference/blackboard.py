@@ -368,11 +368,15 @@ def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, co
 def adoption(board: Board, table_pose, table_size, k, orphans, radius):
     """Deterministic rule A(T): every orphan leg within ``radius`` of a corner of the
     table joins it at its nearest corner. Returns the new (parent, corner) arrays."""
-    corners = rect_corners(table_pose, table_size[0], table_size[1])  # [4, 2]
-    dist2 = ((board.leg_pose[:, 0, None] - corners[:, 0]) ** 2
-             + (board.leg_pose[:, 1, None] - corners[:, 1]) ** 2)  # [M, 4], x and y apart: see table_components
-    nearest = jnp.argmin(dist2, -1).astype(jnp.int32)
-    adopt = orphans & (jnp.min(dist2, -1) < radius**2)
+    # A rectangle's corner nearest a point is the one in the point's quadrant of the
+    # table frame (ties to the lower index, as an argmin over the corners would), so
+    # no [M, 4] distances are formed.
+    c, s = jnp.cos(table_pose[2]), jnp.sin(table_pose[2])
+    dx, dy = board.leg_pose[:, 0] - table_pose[0], board.leg_pose[:, 1] - table_pose[1]
+    local_x, local_y = c * dx + s * dy, c * dy - s * dx
+    dist2 = (jnp.abs(local_x) - table_size[0] / 2) ** 2 + (jnp.abs(local_y) - table_size[1] / 2) ** 2
+    nearest = jnp.where(local_y >= 0, jnp.where(local_x >= 0, 0, 1), jnp.where(local_x >= 0, 3, 2)).astype(jnp.int32)
+    adopt = orphans & (dist2 < radius**2)
     return jnp.where(adopt, k, board.leg_parent), jnp.where(adopt, nearest, board.leg_corner), adopt
 
 

@@ -256,9 +256,13 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     """Pose of a table proposed by an orphan leg at one of its corners, Q(pa(L) | L),
     components weighted as ``table_components`` says, mixed with a uniform pose (over
     the domain, or over the candidates)."""
-    k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
-    flat = categorical(k_pick, jnp.where(components.usable, components.log_p.reshape(-1), 0.0))
-    j, cq = components.slots[flat // 16], jnp.stack([(flat // 4) % 4, flat % 4])
+    k_orphan, k_component, k_noise, k_mix, k_uniform = jax.random.split(key, 5)
+    # The orphan, then its (corner, quarter): two cumulative sums of 16 instead of one
+    # of 256, which XLA lowers to a windowed reduction (benchmarks/NOTES.md: the GPU rate).
+    log_p = jnp.where(components.usable, components.log_p.reshape(-1, 16), 0.0)
+    row = categorical(k_orphan, jax.nn.logsumexp(log_p, -1))
+    flat = categorical(k_component, log_p[row])
+    j, cq = components.slots[row], jnp.stack([flat // 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
     use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~components.usable
     if table_candidates is not None:
