@@ -111,11 +111,33 @@ def test_bad_arena_json_and_noise_names_raise(tmp_path):
 
 
 def test_random_arenas_do_not_overlap():
+    from tactile_bb.models.reference import overlap
+
     arena = random_arena(3, 6)
     assert len(arena.tables) == 6
     assert arena == random_arena(3, 6)
+    extent = (arena.table_size[0] + arena.leg_width + 1.0, arena.table_size[1] + arena.leg_width + 1.0)  # gap 1
+    for i, a in enumerate(arena.tables):
+        assert not any(overlap(a, extent, b, extent) for b in arena.tables[i + 1:])
     with pytest.raises(ValueError, match="could not place"):
         random_arena(0, 60)
+
+
+def test_overlaps_any_agrees_with_the_pairwise_test():
+    from tactile_bb.models.reference import overlap
+    from tactile_bb.sim.arena import overlaps_any
+
+    rng = np.random.default_rng(0)
+    extent = (7.5, 5.5)
+    hits = 0
+    for _ in range(300):
+        pose = (*rng.uniform(0, 20, 2), rng.uniform(-math.pi, math.pi))
+        placed = np.column_stack([rng.uniform(0, 20, (4, 2)), rng.uniform(-math.pi, math.pi, 4)])
+        expected = any(overlap(pose, extent, b, extent) for b in placed)
+        assert overlaps_any(pose, placed, extent) == expected
+        hits += expected
+    assert 50 < hits < 250  # both outcomes well represented
+    assert not overlaps_any((0.0, 0.0, 0.0), np.zeros((0, 3)), extent)
 
 
 def _fake_run(arena, noise, seed, settings, calls=[]):

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 from tactile_bb.geometry import rect_corners
-from tactile_bb.models.reference import overlap as rects_overlap_numpy  # plain NumPy: fast in a Python loop
 
 UNIT = "dm"
 
@@ -132,9 +131,24 @@ def paper_arena() -> Arena:
     return Arena(tables)
 
 
-def _table_overlap(a, b, size, leg, gap):
-    extent = np.asarray([size[0] + leg + gap, size[1] + leg + gap])
-    return rects_overlap_numpy(a, extent, b, extent)
+def overlaps_any(pose, placed, extent) -> bool:
+    """Whether a rectangle at ``pose`` overlaps any of the rectangles at ``placed``
+    ``[N, 3]``, all of size ``extent`` (width, breadth): separating axes, vectorised
+    over ``placed`` (one pair per call cost minutes once an arena filled up)."""
+    if len(placed) == 0:
+        return False
+    placed = np.asarray(placed, float)
+    half_w, half_b = extent[0] / 2, extent[1] / 2
+    ca, sa = math.cos(pose[2]), math.sin(pose[2])
+    cb, sb = np.cos(placed[:, 2]), np.sin(placed[:, 2])
+    cos_rel, sin_rel = np.abs(ca * cb + sa * sb), np.abs(ca * sb - sa * cb)
+    # Equal sizes: the projections' reach is the same on either rectangle's axes.
+    reach_w = half_w + cos_rel * half_w + sin_rel * half_b
+    reach_b = half_b + sin_rel * half_w + cos_rel * half_b
+    dx, dy = placed[:, 0] - pose[0], placed[:, 1] - pose[1]
+    on_a = (np.abs(ca * dx + sa * dy) < reach_w) & (np.abs(ca * dy - sa * dx) < reach_b)
+    on_b = (np.abs(cb * dx + sb * dy) < reach_w) & (np.abs(cb * dy - sb * dx) < reach_b)
+    return bool(np.any(on_a & on_b))
 
 
 def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, height: float | int = 30.0,
@@ -144,6 +158,7 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
         raise ValueError(f"num_tables must be >= 0, got {num_tables}")
     rng = np.random.default_rng(seed)
     reach = math.hypot(*table_size) / 2 + leg_width + margin
+    extent = (table_size[0] + leg_width + gap, table_size[1] + leg_width + gap)
     # Sequential rejection can paint itself into a corner: start afresh a few times.
     for _attempt in range(50):
         tables: list[tuple[float, float, float]] = []
@@ -152,7 +167,7 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
                 break
             t = (float(rng.uniform(reach, width - reach)), float(rng.uniform(reach, height - reach)),
                  float(rng.uniform(-math.pi / 2, math.pi / 2)))
-            if all(not _table_overlap(t, o, table_size, leg_width, gap) for o in tables):
+            if not overlaps_any(t, tables, extent):
                 tables.append(t)
         if len(tables) == num_tables:
             break
