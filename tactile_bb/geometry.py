@@ -119,28 +119,31 @@ def rects_overlap_trig(
     size_a: Float[ArrayLike, "2"],
     cos_a: Float[ArrayLike, ""],
     sin_a: Float[ArrayLike, ""],
-    pose_b: Float[ArrayLike, "3"],
+    pose_b: Float[ArrayLike, "3 *many"],
     size_b: Float[ArrayLike, "2"],
-    cos_b: Float[ArrayLike, ""],
-    sin_b: Float[ArrayLike, ""],
-) -> Bool[Array, ""]:
-    """`rects_overlap` given each heading's cosine and sine.
+    cos_b: Float[ArrayLike, "*many"],
+    sin_b: Float[ArrayLike, "*many"],
+) -> Bool[ArrayLike, "*many"]:
+    """`rects_overlap` given each heading's cosine and sine; ``pose_b`` may hold many
+    rectangles along trailing axes (``[3, N]``), and NumPy inputs give NumPy outputs
+    (a host-side loop would otherwise run eager JAX ops).
 
     Taking the trigonometry as input lets one rectangle be tested against many whose
     cosines are computed once: the relative heading phi = theta_b - theta_a then needs
     only products, and each rectangle's projection radius on the other's axes needs
     only |cos phi| and |sin phi|."""
-    pose_a, pose_b = jnp.asarray(pose_a), jnp.asarray(pose_b)
-    half_a, half_b = jnp.asarray(size_a) / 2, jnp.asarray(size_b) / 2
+    xp = np if all(isinstance(x, (np.ndarray, np.generic, float, tuple)) for x in (pose_a, pose_b, cos_b)) else jnp
+    pose_a, pose_b = xp.asarray(pose_a), xp.asarray(pose_b)
+    half_a, half_b = xp.asarray(size_a) / 2, xp.asarray(size_b) / 2
     cp, sp = cos_a * cos_b + sin_a * sin_b, cos_a * sin_b - sin_a * cos_b
-    acp, asp = jnp.abs(cp), jnp.abs(sp)
+    acp, asp = xp.abs(cp), xp.abs(sp)
     dx, dy = pose_b[0] - pose_a[0], pose_b[1] - pose_a[1]
     gx, gy = cos_a * dx + sin_a * dy, -sin_a * dx + cos_a * dy  # gap in a's frame
     hx, hy = cp * gx + sp * gy, -sp * gx + cp * gy  # gap in b's frame
-    on_a = (jnp.abs(gx) < half_a[0] + acp * half_b[0] + asp * half_b[1]) & (
-        jnp.abs(gy) < half_a[1] + asp * half_b[0] + acp * half_b[1])
-    on_b = (jnp.abs(hx) < half_b[0] + acp * half_a[0] + asp * half_a[1]) & (
-        jnp.abs(hy) < half_b[1] + asp * half_a[0] + acp * half_a[1])
+    on_a = (xp.abs(gx) < half_a[0] + acp * half_b[0] + asp * half_b[1]) & (
+        xp.abs(gy) < half_a[1] + asp * half_b[0] + acp * half_b[1])
+    on_b = (xp.abs(hx) < half_b[0] + acp * half_a[0] + asp * half_a[1]) & (
+        xp.abs(hy) < half_b[1] + asp * half_a[0] + acp * half_a[1])
     return on_a & on_b
 
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from tactile_bb.geometry import rect_corners, rects_overlap, rects_overlap_trig, square_perimeter_distances, wrap_angle
+from tactile_bb.geometry import rect_corners, rects_overlap, square_perimeter_distances, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, TableRow, leg_row, table_row, validate_board, validate_shapelets
 from tactile_bb.parallel import shard_batch
 from tactile_bb.params import ModelParams

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_bb.geometry import rect_corners
+from tactile_bb.geometry import rect_corners, rects_overlap_trig
 
 UNIT = "dm"
 
@@ -133,22 +133,14 @@ def paper_arena() -> Arena:
 
 def overlaps_any(pose, placed, extent) -> bool:
     """Whether a rectangle at ``pose`` overlaps any of the rectangles at ``placed``
-    ``[N, 3]``, all of size ``extent`` (width, breadth): separating axes, vectorised
-    over ``placed`` (one pair per call cost minutes once an arena filled up)."""
+    ``[N, 3]``, all of size ``extent`` (width, breadth): one vectorised separating-axes
+    test (one call per pair cost minutes once an arena filled up)."""
     if len(placed) == 0:
         return False
-    placed = np.asarray(placed, float)
-    half_w, half_b = extent[0] / 2, extent[1] / 2
-    ca, sa = math.cos(pose[2]), math.sin(pose[2])
-    cb, sb = np.cos(placed[:, 2]), np.sin(placed[:, 2])
-    cos_rel, sin_rel = np.abs(ca * cb + sa * sb), np.abs(ca * sb - sa * cb)
-    # Equal sizes: the projections' reach is the same on either rectangle's axes.
-    reach_w = half_w + cos_rel * half_w + sin_rel * half_b
-    reach_b = half_b + sin_rel * half_w + cos_rel * half_b
-    dx, dy = placed[:, 0] - pose[0], placed[:, 1] - pose[1]
-    on_a = (np.abs(ca * dx + sa * dy) < reach_w) & (np.abs(ca * dy - sa * dx) < reach_b)
-    on_b = (np.abs(cb * dx + sb * dy) < reach_w) & (np.abs(cb * dy - sb * dx) < reach_b)
-    return bool(np.any(on_a & on_b))
+    placed, extent = np.asarray(placed, float), np.asarray(extent, float)
+    hits = rects_overlap_trig(np.asarray(pose, float), extent, math.cos(pose[2]), math.sin(pose[2]),
+                              placed.T, extent, np.cos(placed[:, 2]), np.sin(placed[:, 2]))
+    return bool(np.any(hits))
 
 
 def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, height: float | int = 30.0,
