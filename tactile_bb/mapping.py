@@ -20,7 +20,7 @@ import numpy as np
 import optimistix as optx
 
 from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
-from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, log_joint
+from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, canonical_board, log_joint
 from tactile_bb.params import ModelParams
 from tactile_bb.physical_sensor import PhysicalSensor, physical_reports
 from tactile_bb.sim.arena import Arena, pose_grid
@@ -187,7 +187,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     bar.update()
     bar.set_postfix_str("polish")
     if settings.polish:
-        boards = _polish_jit(params, boards, shapelets, settings.polish_steps)
+        # The polish moves headings freely; the board's copy is the canonical one.
+        boards = canonical_board(_polish_jit(params, boards, shapelets, settings.polish_steps))
     lap("polish", boards)
     bar.update()
     bar.set_postfix_str("scoring")

@@ -18,6 +18,13 @@ Acceptance rules:
   ``"paper"``   eq. 29 as the paper does it: Gibbs/Barker acceptance
                 sigma(beta * (logP_new - logP_old)) of the Markov-blanket conditional,
                 ignoring proposal densities (exact only for the symmetric moves).
+
+Both rules move on the model's quotient of pose space (``tactile_bb.models.board``):
+every proposal returns canonical headings and, for ``"rjmcmc"``, its density on the
+quotient, so a square leg's four equivalent headings and a table's two are one
+state, not copies the chains would have to find. The paper rule reads proposal
+densities nowhere, so the quotient changes it only through the uniform components'
+heading ranges.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from tactile_bb.geometry import rect_corners
 from tactile_bb.inference import proposals as Q
 from tactile_bb.models import (
-    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint,
+    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, relabel_corner,
     shapelet_cause_sums, table_row,
 )
 from tactile_bb.models.logjoint import leg_shapelet_log_terms
@@ -357,8 +364,9 @@ def propose_child_birth_death(key, state: ChainState, problem: Problem, beta, co
     corner = jnp.where(birth, born_corner, board.leg_corner[victim])
     mean = Q.child_leg_mean(board.table_pose[jnp.clip(parent, 0)], board.table_size[jnp.clip(parent, 0)],
                             jnp.clip(corner, 0, 3))
-    pose = jnp.where(birth, Q.sample_child_leg(k_pose, mean, config.scales, discrete), board.leg_pose[victim])
-    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete)
+    pose = jnp.where(birth, Q.sample_child_leg(k_pose, mean, config.scales, discrete, config.adopt_radius),
+                     board.leg_pose[victim])
+    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete, config.adopt_radius)
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_pick - log_q, log_pick + log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, (n_tables > 0) & ~full, count > 0)
     return _leg_move(k_acc, state, problem, beta, config, jnp.where(birth, free, victim),
@@ -450,20 +458,26 @@ def propose_leg_walk(key, state: ChainState, problem: Problem, beta, config: Sam
     k_leg, k_step, k_acc = jax.random.split(key, 3)
     j, n_legs = Q.choose(k_leg, state.board.leg_active)
     old = leg_row(state.board, j)
-    pose = Q.walk(k_step, old.pose, config.scales.walk_leg_xy, config.scales.walk_leg_theta, problem.leg_candidates)
+    pose = Q.walk_leg(k_step, old.pose, config.scales.walk_leg_xy, config.scales.walk_leg_theta, problem.leg_candidates)
     new_row = LegRow(pose, old.width, old.texture, old.parent, old.corner, old.active)
     return _leg_move(k_acc, state, problem, beta, config, j, new_row, jnp.zeros(()), n_legs > 0, 4)
 
 
 def propose_table_walk(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
-    """Random-walk move of one table's pose, its legs staying attached (symmetric)."""
+    """Random-walk move of one table's pose, its legs staying attached (symmetric). A
+    step across the end of the heading range continues on the table's other copy, so
+    its children's corner labels turn with it."""
     k_table, k_step, k_acc = jax.random.split(key, 3)
     board = state.board
     k, n_tables = Q.choose(k_table, board.table_active)
     old = table_row(board, k)
     pose = Q.walk(k_step, old.pose, config.scales.walk_table_xy, config.scales.walk_table_theta, problem.table_candidates)
+    corner = board.leg_corner
+    if problem.table_candidates is None:
+        pose, flipped = Q.canonical_table_pose(pose)
+        corner = relabel_corner(corner, flipped & (board.leg_parent == k))
     new_row = TableRow(pose, old.size, old.texture, old.active)
-    return _table_move(k_acc, state, problem, beta, config, k, new_row, board.leg_parent, board.leg_corner,
+    return _table_move(k_acc, state, problem, beta, config, k, new_row, board.leg_parent, corner,
                        jnp.zeros(()), n_tables > 0, 5)
 
 

@@ -1,8 +1,13 @@
 """Proposal distributions Q(.) of the blackboard moves, continuous or discrete.
 
 Every family offers ``sample`` and ``log_density`` so that the reversible-jump rule
-can weigh each move against its reverse. The discrete variants restrict poses to a
-finite candidate set (a test mode that makes the state space enumerable).
+can weigh each move against its reverse. Continuous proposals live on the model's
+quotient (``tactile_bb.models.board``): they return canonical headings (legs on
+``[-pi/4, pi/4)``, tables on ``[-pi/2, pi/2)``), and their densities are densities of
+the canonical pose, each the sum over the copies that map to it (wrapped normals for
+headings; a table's two half-turn copies). The discrete variants restrict poses to a
+finite candidate set taken as given (a test mode that makes the state space
+enumerable).
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from tactile_bb.geometry import CORNER_SIGNS, rect_corners, rotation, wrap_angle
-from tactile_bb.models import Board, Shapelets
+from tactile_bb.models import LEG_HEADING_PERIOD, TABLE_HEADING_PERIOD, Board, Shapelets, canonical_table_heading
 
 _MATCH_TOL = 1e-6
 
@@ -33,6 +38,13 @@ class ProposalScales(eqx.Module):
     walk_table_xy: float = eqx.field(static=True, default=0.1)
     walk_table_theta: float = eqx.field(static=True, default=0.03)
     uniform_weight: float = eqx.field(static=True, default=0.1)  # births uniform over the domain
+    # A child's prior c_L + alpha exp(-Delta_TL) is mostly its flat c_L part, spread over
+    # the adoption disc and every heading: child births draw from there this often.
+    child_uniform_weight: float = eqx.field(static=True, default=0.3)
+    # Likewise a table whose child is unaligned: this share of the data-driven table
+    # proposals puts a uniformly drawn corner within corner_radius of the orphan, the
+    # heading uniform (it carries most of a table's mass when tempered).
+    table_broad_weight: float = eqx.field(static=True, default=0.2)
     corner_boost: float = eqx.field(static=True, default=2.0)  # log-weight per corner a table would fill
     corner_radius: float = eqx.field(static=True, default=0.6)
     max_partners: int = eqx.field(static=True, default=16)  # orphans compared pairwise for the weights
@@ -43,21 +55,42 @@ def in_domain(pose, domain: Float[Array, "4"]) -> Bool[Array, ""]:
     return (pose[0] >= domain[0]) & (pose[0] <= domain[1]) & (pose[1] >= domain[2]) & (pose[1] <= domain[3])
 
 
-def _log_uniform(pose, domain):
-    volume = (domain[1] - domain[0]) * (domain[3] - domain[2]) * 2 * jnp.pi
+def _log_uniform(pose, domain, period):
+    """Uniform over the domain and a heading period (the object's fundamental domain)."""
+    volume = (domain[1] - domain[0]) * (domain[3] - domain[2]) * period
     return jnp.where(in_domain(pose, domain), -jnp.log(volume), -jnp.inf)
 
 
-def _sample_uniform(key, domain):
+def _sample_uniform(key, domain, period):
     u = jax.random.uniform(key, (3,), domain.dtype)
     return jnp.stack([domain[0] + u[0] * (domain[1] - domain[0]), domain[2] + u[1] * (domain[3] - domain[2]),
-                      (2 * u[2] - 1) * jnp.pi])
-
-
+                      (u[2] - 0.5) * period])
 
 
 def _log_normal(x, mean, sigma):
     return -0.5 * ((x - mean) / sigma) ** 2 - jnp.log(sigma) - 0.5 * jnp.log(2 * jnp.pi)
+
+
+_IMAGES = 3  # images each side: past 3 periods a normal of sigma <= period/2 adds < e^-24
+
+
+def log_wrapped_normal(d, sigma, period):
+    """Log density on ``[-period/2, period/2)`` of a normal of spread ``sigma`` wrapped
+    onto a circle of circumference ``period``, at offset ``d`` (any real)."""
+    d = wrap_angle(d, period)
+    shifts = jnp.arange(-_IMAGES, _IMAGES + 1, dtype=jnp.asarray(d).dtype) * period
+    return jax.nn.logsumexp(_log_normal(d[..., None] + shifts, 0.0, sigma), -1)
+
+
+def _canonical_leg_pose(pose):
+    return pose.at[2].set(wrap_angle(pose[2], LEG_HEADING_PERIOD))
+
+
+def canonical_table_pose(pose) -> tuple[Float[Array, "3"], Bool[Array, ""]]:
+    """A table pose with its heading on ``[-pi/2, pi/2)``, and whether that took a half
+    turn (the table's children then change corner labels)."""
+    theta, flipped = canonical_table_heading(pose[2])
+    return pose.at[2].set(theta), flipped
 
 
 def _wrap_pose(pose):
@@ -108,7 +141,8 @@ def sample_orphan_leg(key, shapelets, leg_width, scales: ProposalScales, domain,
     dtype = shapelets.xy.dtype  # draws in the problem's precision, whatever x64 says
     noise = jax.random.normal(k_noise, (3,), dtype) * jnp.array([scales.birth_xy, scales.birth_xy, scales.birth_theta], dtype)
     use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~jnp.any(shapelets.mask)
-    return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), _wrap_pose(mean + noise))
+    return jnp.where(use_uniform, _sample_uniform(k_uniform, domain, LEG_HEADING_PERIOD),
+                     _canonical_leg_pose(mean + noise))
 
 
 def log_q_orphan_leg(pose, shapelets, leg_width, scales: ProposalScales, domain, leg_candidates=None):
@@ -118,13 +152,14 @@ def log_q_orphan_leg(pose, shapelets, leg_width, scales: ProposalScales, domain,
     means = shapelet_leg_means(shapelets, leg_width)
     per = (
         _log_normal(pose[0], means[:, 0], scales.birth_xy) + _log_normal(pose[1], means[:, 1], scales.birth_xy)
-        + _log_normal(wrap_angle(pose[2] - means[:, 2]), 0.0, scales.birth_theta)
+        + log_wrapped_normal(pose[2] - means[:, 2], scales.birth_theta, LEG_HEADING_PERIOD)
     )
     per = jnp.where(shapelets.mask, per, -jnp.inf)
     log_data = jax.nn.logsumexp(per) - jnp.log(jnp.maximum(jnp.sum(shapelets.mask), 1))
     weight = jnp.where(jnp.any(shapelets.mask), scales.uniform_weight, 1.0)
-    mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + _log_uniform(pose, domain))
-    return jnp.where(jnp.any(shapelets.mask), mixed, _log_uniform(pose, domain))
+    log_uniform = _log_uniform(pose, domain, LEG_HEADING_PERIOD)
+    mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + log_uniform)
+    return jnp.where(jnp.any(shapelets.mask), mixed, log_uniform)
 
 
 # ------------------------------------------------------------------ child-leg births
@@ -134,21 +169,33 @@ def child_leg_mean(table_pose, table_size, corner) -> Float[Array, "3"]:
     return jnp.concatenate([xy, table_pose[2:3]])
 
 
-def sample_child_leg(key, mean, scales: ProposalScales, discrete: bool):
-    """Pose of a leg proposed by its table at a corner, Q(ch(T) | T)."""
+def sample_child_leg(key, mean, scales: ProposalScales, discrete: bool, radius):
+    """Pose of a leg proposed by its table at a corner, Q(ch(T) | T): near the ideal
+    pose ``mean``, or uniform over the disc of ``radius`` around the corner and every
+    heading (weight ``child_uniform_weight``)."""
     if discrete:
         return _wrap_pose(mean)
-    noise = jax.random.normal(key, (3,), mean.dtype) * jnp.array([scales.child_xy, scales.child_xy, scales.child_theta], mean.dtype)
-    return _wrap_pose(mean + noise)
+    k_noise, k_mix, k_disc = jax.random.split(key, 3)
+    noise = jax.random.normal(k_noise, (3,), mean.dtype) * jnp.array([scales.child_xy, scales.child_xy, scales.child_theta], mean.dtype)
+    u = jax.random.uniform(k_disc, (3,), mean.dtype)
+    r, angle = radius * jnp.sqrt(u[0]), 2 * jnp.pi * u[1]
+    disc = jnp.stack([mean[0] + r * jnp.cos(angle), mean[1] + r * jnp.sin(angle), (u[2] - 0.5) * LEG_HEADING_PERIOD])
+    use_disc = jax.random.bernoulli(k_mix, scales.child_uniform_weight)
+    return jnp.where(use_disc, disc, _canonical_leg_pose(mean + noise))
 
 
-def log_q_child_leg(pose, mean, scales: ProposalScales, discrete: bool):
+def log_q_child_leg(pose, mean, scales: ProposalScales, discrete: bool, radius):
     """Log density of ``sample_child_leg`` at ``pose``."""
     if discrete:
         return jnp.where(_matches(pose, mean[None])[0], 0.0, -jnp.inf)
-    return jnp.sum(_log_normal(pose[:2], mean[:2], scales.child_xy)) + _log_normal(
-        wrap_angle(pose[2] - mean[2]), 0.0, scales.child_theta
-    )
+    log_near = jnp.sum(_log_normal(pose[:2], mean[:2], scales.child_xy)) + log_wrapped_normal(
+        pose[2] - mean[2], scales.child_theta, LEG_HEADING_PERIOD)
+    inside = jnp.sum((pose[:2] - mean[:2]) ** 2) < radius**2
+    log_disc = jnp.where(inside, -jnp.log(jnp.pi * radius**2 * LEG_HEADING_PERIOD), -jnp.inf)
+    w = scales.child_uniform_weight
+    if w == 0:
+        return log_near
+    return jnp.logaddexp(jnp.log1p(-min(w, 1 - 1e-12)) + log_near, jnp.log(w) + log_disc)
 
 
 # ------------------------------------------------------------------ table births
@@ -254,9 +301,10 @@ def table_components(board: Board, orphan: Bool[Array, " M"], table_size, scales
 def sample_table(key, board: Board, components: TableComponents, table_size, scales: ProposalScales, domain,
                  table_candidates=None):
     """Pose of a table proposed by an orphan leg at one of its corners, Q(pa(L) | L),
-    components weighted as ``table_components`` says, mixed with a uniform pose (over
-    the domain, or over the candidates)."""
-    k_orphan, k_component, k_noise, k_mix, k_uniform = jax.random.split(key, 5)
+    components weighted as ``table_components`` says (a ``table_broad_weight`` share
+    of them with any heading and the corner anywhere within ``corner_radius`` of the
+    orphan), mixed with a uniform pose (over the domain, or over the candidates)."""
+    k_orphan, k_component, k_noise, k_mix, k_uniform, k_broad = jax.random.split(key, 6)
     # The orphan, then its (corner, quarter): two cumulative sums of 16 instead of one
     # of 256, which XLA lowers to a windowed reduction (benchmarks/NOTES.md: the GPU rate).
     log_p = jnp.where(components.usable, components.log_p.reshape(-1, 16), 0.0)
@@ -268,12 +316,23 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     if table_candidates is not None:
         uniform = table_candidates[jax.random.randint(k_uniform, (), 0, table_candidates.shape[0])]
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
-    # Heading first, then the centre that puts the chosen corner on the leg.
+    # Heading first, then the centre that puts the chosen corner on the leg; the
+    # centre does not depend on which of the table's two copies is kept.
     theta = wrap_angle(mean[2] + scales.table_theta * jax.random.normal(k_noise, (), mean.dtype))
     offset = jnp.asarray(CORNER_SIGNS, table_size.dtype)[cq[0]] * table_size[:2] / 2
     centre = board.leg_pose[j, :2] - rotation(theta) @ offset
     centre = centre + scales.table_xy * jax.random.normal(jax.random.fold_in(k_noise, 1), (2,), mean.dtype)
-    return jnp.where(use_uniform, _sample_uniform(k_uniform, domain), jnp.concatenate([centre, theta[None]]))
+    data, _ = canonical_table_pose(jnp.concatenate([centre, theta[None]]))
+    k_use, k_where = jax.random.split(k_broad)
+    u = jax.random.uniform(k_where, (4,), mean.dtype)
+    broad_theta = (u[0] - 0.5) * TABLE_HEADING_PERIOD
+    broad_corner = jnp.minimum((4 * u[1]).astype(jnp.int32), 3)
+    r, angle = scales.corner_radius * jnp.sqrt(u[2]), 2 * jnp.pi * u[3]
+    point = board.leg_pose[j, :2] + r * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+    broad_offset = jnp.asarray(CORNER_SIGNS, table_size.dtype)[broad_corner] * table_size[:2] / 2
+    broad = jnp.concatenate([point - rotation(broad_theta) @ broad_offset, broad_theta[None]])
+    data = jnp.where(jax.random.bernoulli(k_use, scales.table_broad_weight), broad, data)
+    return jnp.where(use_uniform, _sample_uniform(k_uniform, domain, TABLE_HEADING_PERIOD), data)
 
 
 def log_q_table(pose, board: Board, components: TableComponents, table_size, scales: ProposalScales, domain,
@@ -290,21 +349,45 @@ def log_q_table(pose, board: Board, components: TableComponents, table_size, sca
         uniform = jnp.where(is_candidate, 1.0 / table_candidates.shape[0], 0.0)
         return jnp.log((1 - weight) * data + weight * uniform)
     quarter = jnp.arange(4) * (jnp.pi / 2)
-    d_theta = wrap_angle(pose[2] - legs[:, None, 2] - quarter)  # [K, q]
-    log_theta = _log_normal(d_theta, 0.0, scales.table_theta)
     offset = jnp.asarray(CORNER_SIGNS, table_size.dtype) * table_size[:2] / 2  # [c, 2]
-    rotated = rotation(pose[2]) @ offset.T  # [2, c]
-    log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
-              + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
-    log_data = jax.nn.logsumexp(components.log_p + log_theta[:, None, :] + log_xy[:, :, None])
-    mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + _log_uniform(pose, domain))
-    return jnp.where(components.usable, mixed, _log_uniform(pose, domain))
+
+    def log_data_at(theta):
+        """The data-driven density on the full circle at heading ``theta``."""
+        log_theta = log_wrapped_normal(theta - legs[:, None, 2] - quarter, scales.table_theta, 2 * jnp.pi)  # [K, q]
+        rotated = rotation(theta) @ offset.T  # [2, c]
+        log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
+                  + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
+        return jax.nn.logsumexp(components.log_p + log_theta[:, None, :] + log_xy[:, :, None])
+
+    # The canonical pose is reached from both half-turn copies of the table.
+    log_aligned = jnp.logaddexp(log_data_at(pose[2]), log_data_at(pose[2] + jnp.pi))
+    # The broad part: orphan j (its marginal weight), a uniform corner within the radius
+    # of it, a uniform heading; drawn on the canonical heading range directly.
+    corners = pose[:2, None] + rotation(pose[2]) @ offset.T  # [2, c]
+    near = ((corners[0] - legs[:, 0, None]) ** 2 + (corners[1] - legs[:, 1, None]) ** 2
+            < scales.corner_radius**2)  # [K, c]
+    row_p = jnp.exp(jax.nn.logsumexp(components.log_p, (1, 2)))  # [K]
+    broad = jnp.sum(row_p[:, None] * near) / (4 * TABLE_HEADING_PERIOD * jnp.pi * scales.corner_radius**2)
+    b = scales.table_broad_weight
+    log_data = log_aligned if b == 0 else jnp.logaddexp(jnp.log1p(-min(b, 1 - 1e-12)) + log_aligned,
+                                                         jnp.log(b) + jnp.log(broad))
+    log_uniform = _log_uniform(pose, domain, TABLE_HEADING_PERIOD)
+    mixed = jnp.logaddexp(jnp.log1p(-jnp.minimum(weight, 1 - 1e-12)) + log_data, jnp.log(weight) + log_uniform)
+    return jnp.where(components.usable, mixed, log_uniform)
 
 
 # ------------------------------------------------------------------ random walks
 def walk(key, pose, sigma_xy, sigma_theta, candidates=None):
-    """Symmetric pose move: a Gaussian step, or a uniform jump among candidates."""
+    """Symmetric pose move: a Gaussian step (heading on the full circle: the caller
+    takes it to the object's fundamental domain), or a uniform jump among candidates."""
     if candidates is not None:
         return candidates[jax.random.randint(key, (), 0, candidates.shape[0])]
     step = jax.random.normal(key, (3,), pose.dtype) * jnp.array([sigma_xy, sigma_xy, sigma_theta], pose.dtype)
     return _wrap_pose(pose + step)
+
+
+def walk_leg(key, pose, sigma_xy, sigma_theta, candidates=None):
+    """``walk`` for a leg: the heading wrapped onto ``[-pi/4, pi/4)`` (a random walk on
+    that circle, still symmetric)."""
+    moved = walk(key, pose, sigma_xy, sigma_theta, candidates)
+    return moved if candidates is not None else _canonical_leg_pose(moved)

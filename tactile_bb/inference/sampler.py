@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference.tempering import TemperedTrace, run_tempered
-from tactile_bb.models import Board, validate_board, validate_shapelets
+from tactile_bb.models import Board, canonical_board, validate_board, validate_shapelets
 from tactile_bb.parallel import shard_batch
 
 
@@ -135,8 +135,12 @@ def _empty_stats():
 
 
 def init_states(problem: bb.Problem, board: Board, batch_shape: tuple[int, ...], config: bb.SamplerConfig) -> bb.ChainState:
-    """Chains ``batch_shape`` all started at ``board``."""
-    state = bb.init_state(problem, sanitise(board), config)
+    """Chains ``batch_shape`` all started at ``board`` (its headings taken to their
+    fundamental domains, unless the problem's poses are a candidate set)."""
+    board = sanitise(board)
+    if problem.leg_candidates is None and problem.table_candidates is None:
+        board = canonical_board(board)
+    state = bb.init_state(problem, board, config)
     return jax.tree.map(lambda x: jnp.broadcast_to(x, batch_shape + x.shape), state)
 
 

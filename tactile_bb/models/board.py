@@ -4,10 +4,20 @@ A board is a *set* stored in slots: slot order carries no meaning, inactive slot
 contribute nothing, and a leg names its parent by table slot (-1 for the null
 cause) and the corner it stands at (0..3, see ``tactile_bb.geometry``). A leg whose
 parent slot is inactive is treated as caused by the null prior alone.
+
+Headings are quotiented by the objects' symmetries: a square leg at ``theta`` and at
+``theta + k pi/2`` is one object, and so is a table at ``theta`` and at ``theta + pi``
+with its corners relabelled ``c -> (c + 2) % 4``. The model's parameter space holds
+one copy of each: leg headings on ``[-pi/4, pi/4)``, table headings on
+``[-pi/2, pi/2)`` (``LEG_HEADING_PERIOD``, ``TABLE_HEADING_PERIOD``). The log-joint
+is invariant under both maps, so it needs no change; what the quotient fixes is the
+*measure*: flat priors integrate over one copy, and every proposal density is a
+density on the quotient. ``canonical_board`` maps any board to its copy.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -16,9 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from tactile_bb.geometry import wrap_angle
 from tactile_bb.params import ModelParams
 
 QUEUE_LENGTH = 7  # the paper's working memory of the most recent shapelets
+LEG_HEADING_PERIOD = math.pi / 2  # a square leg repeats every quarter turn
+TABLE_HEADING_PERIOD = math.pi  # a rectangle every half turn (its corners relabelled)
 
 
 class Board(eqx.Module):
@@ -288,3 +301,31 @@ def set_table(board: Board, k, row: TableRow) -> Board:
         (board.table_pose.at[k].set(row.pose), board.table_size.at[k].set(row.size),
          board.table_texture.at[k].set(row.texture), board.table_active.at[k].set(row.active)),
     )
+
+
+def canonical_table_heading(theta: Float[Array, "*n"]) -> tuple[Float[Array, "*n"], Bool[Array, "*n"]]:
+    """A table heading on ``[-pi/2, pi/2)`` and whether reaching it took an odd number
+    of half turns (then the table's corners are relabelled ``c -> (c + 2) % 4``)."""
+    canonical = wrap_angle(theta, TABLE_HEADING_PERIOD)
+    turns = jnp.round((theta - canonical) / TABLE_HEADING_PERIOD).astype(jnp.int32)
+    return canonical, (turns % 2) == 1
+
+
+def relabel_corner(corner: Int[Array, "*n"], flipped: Bool[Array, "*n"]) -> Int[Array, "*n"]:
+    """A corner index after its table turned by half a turn where ``flipped`` (the
+    corners ``(+,+), (-,+), (-,-), (+,-)`` trade places with their opposites)."""
+    return jnp.where(flipped & (corner >= 0), (corner + 2) % 4, corner)
+
+
+def canonical_board(board: Board) -> Board:
+    """The same board with every heading in its fundamental domain: leg headings on
+    ``[-pi/4, pi/4)``, table headings on ``[-pi/2, pi/2)`` and the children of a table
+    that turned by half a turn relabelled (any batch shape; the log-joint is unchanged)."""
+    theta, flipped = canonical_table_heading(board.table_pose[..., 2])
+    parent = jnp.clip(board.leg_parent, 0)
+    child_flipped = (board.leg_parent >= 0) & jnp.take_along_axis(flipped, parent, -1)
+    return eqx.tree_at(
+        lambda b: (b.table_pose, b.leg_pose, b.leg_corner), board,
+        (board.table_pose.at[..., 2].set(theta),
+         board.leg_pose.at[..., 2].set(wrap_angle(board.leg_pose[..., 2], LEG_HEADING_PERIOD)),
+         relabel_corner(board.leg_corner, child_flipped)))

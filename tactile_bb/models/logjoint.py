@@ -11,6 +11,13 @@ small pose box (eq. 28). ``m_T`` counts the corners of table T with no leg,
 part of its identity (the sampler chooses it), so ``Delta_TL`` of eq. 10 is taken at
 that corner; the paper's minimum over corners is the best such choice.
 
+The target is a density over the quotient of pose space by the objects' symmetries
+(``tactile_bb.models.board``): a leg heading and that heading plus a quarter turn, or
+a table heading and that heading plus a half turn with its corners relabelled, are
+one hypothesis, and every factor here is invariant under both maps (eq. 10 compares
+headings modulo a quarter turn; eq. 12 takes the nearest side). A flat prior such as
+``c_L delta3`` thus gives a leg a mass over ``[-pi/4, pi/4)``, one copy, not four.
+
 Everything here is pure and traceable; ``evaluate_log_joint`` is the checked, jitted
 entry point that batches over leading axes.
 """
