@@ -120,3 +120,34 @@ def test_canonical_board_keeps_the_log_joint_and_the_heading_ranges():
         np.testing.assert_allclose(corner_gaps(canonical), corner_gaps(board), atol=1e-9)
         turned_any = turned_any or bool(np.any(np.asarray(canonical.leg_corner) != np.asarray(board.leg_corner)))
     assert turned_any
+
+
+def test_table_proposal_density_sums_both_half_turn_copies():
+    # log_q_table's one pass over half-turn-symmetrised weights against its definition:
+    # the full-circle mixture at the canonical heading plus at that heading + pi.
+    from tactile_bb.inference import proposals as Q
+    from tactile_bb.models.synthetic import random_scene
+
+    rng = np.random.default_rng(0)
+    size = tbb.ModelParams.paper().table_size
+    scales = Q.ProposalScales(table_broad_weight=0.0, uniform_weight=1e-300)
+    domain = jnp.array([-50.0, 50.0, -50.0, 50.0])
+    quarter = jnp.arange(4) * (math.pi / 2)
+    offset = jnp.asarray(tbb.geometry.CORNER_SIGNS) * size[:2] / 2
+    for _ in range(20):
+        board, _ = random_scene(rng, max_tables=4, max_legs=16, num_tables=0, num_orphans=6)
+        components = Q.table_components(board, board.leg_active, size, scales)
+        legs = board.leg_pose[components.slots]
+        means = np.asarray(Q.table_means(legs, size))[rng.integers(0, 6)].reshape(-1, 3)
+        pose, _ = Q.canonical_table_pose(jnp.asarray(means[rng.integers(0, 16)] + rng.normal(0, [0.1, 0.1, 0.03])))
+
+        def full_circle(theta):
+            log_theta = Q.log_wrapped_normal(theta - legs[:, None, 2] - quarter, scales.table_theta, 2 * math.pi)
+            rotated = tbb.geometry.rotation(theta) @ offset.T
+            log_xy = (Q._log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
+                      + Q._log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))
+            return jax.nn.logsumexp(components.log_p + log_theta[:, None, :] + log_xy[:, :, None])
+
+        want = float(jnp.logaddexp(full_circle(pose[2]), full_circle(pose[2] + math.pi)))
+        assert np.isfinite(want)
+        np.testing.assert_allclose(float(Q.log_q_table(pose, board, components, size, scales, domain)), want, atol=1e-9)

@@ -12,6 +12,8 @@ enumerable).
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -61,24 +63,36 @@ def _log_uniform(pose, domain, period):
     return jnp.where(in_domain(pose, domain), -jnp.log(volume), -jnp.inf)
 
 
-def _sample_uniform(key, domain, period):
-    u = jax.random.uniform(key, (3,), domain.dtype)
+def _uniform_pose(u, domain, period):
+    """The uniform pose that three uniform draws ``u`` on [0, 1) give."""
     return jnp.stack([domain[0] + u[0] * (domain[1] - domain[0]), domain[2] + u[1] * (domain[3] - domain[2]),
                       (u[2] - 0.5) * period])
+
+
+def _sample_uniform(key, domain, period):
+    return _uniform_pose(jax.random.uniform(key, (3,), domain.dtype), domain, period)
 
 
 def _log_normal(x, mean, sigma):
     return -0.5 * ((x - mean) / sigma) ** 2 - jnp.log(sigma) - 0.5 * jnp.log(2 * jnp.pi)
 
 
-_IMAGES = 3  # images each side: past 3 periods a normal of sigma <= period/2 adds < e^-24
+def _num_images(sigma, period) -> int:
+    """Images each side of the nearest that a wrapped normal needs: those left out lie
+    beyond (n + 1/2) periods, where the normal is below 2^-60 of its peak (float64's
+    resolution) once (n + 1/2) period > 9.2 sigma."""
+    return max(0, math.ceil(9.2 * sigma / period - 0.5))
 
 
-def log_wrapped_normal(d, sigma, period):
+def log_wrapped_normal(d, sigma: float, period: float):
     """Log density on ``[-period/2, period/2)`` of a normal of spread ``sigma`` wrapped
-    onto a circle of circumference ``period``, at offset ``d`` (any real)."""
+    onto a circle of circumference ``period``, at offset ``d`` (any real): the images
+    within float64 resolution of the peak, counted from the static spread."""
     d = wrap_angle(d, period)
-    shifts = jnp.arange(-_IMAGES, _IMAGES + 1, dtype=jnp.asarray(d).dtype) * period
+    n = _num_images(sigma, period)
+    if n == 0:
+        return _log_normal(d, 0.0, sigma)
+    shifts = jnp.arange(-n, n + 1, dtype=jnp.asarray(d).dtype) * period
     return jax.nn.logsumexp(_log_normal(d[..., None] + shifts, 0.0, sigma), -1)
 
 
@@ -304,7 +318,7 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     components weighted as ``table_components`` says (a ``table_broad_weight`` share
     of them with any heading and the corner anywhere within ``corner_radius`` of the
     orphan), mixed with a uniform pose (over the domain, or over the candidates)."""
-    k_orphan, k_component, k_noise, k_mix, k_uniform, k_broad = jax.random.split(key, 6)
+    k_orphan, k_component, k_noise, k_mix, k_uniform = jax.random.split(key, 5)
     # The orphan, then its (corner, quarter): two cumulative sums of 16 instead of one
     # of 256, which XLA lowers to a windowed reduction (benchmarks/NOTES.md: the GPU rate).
     log_p = jnp.where(components.usable, components.log_p.reshape(-1, 16), 0.0)
@@ -312,7 +326,9 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     flat = categorical(k_component, log_p[row])
     j, cq = components.slots[row], jnp.stack([flat // 4, flat % 4])
     mean = table_means(board.leg_pose[j][None], table_size)[0, cq[0], cq[1]]
-    use_uniform = jax.random.bernoulli(k_mix, scales.uniform_weight) | ~components.usable
+    # One draw picks the mixture's part: uniform below w, broad in the next (1 - w) b.
+    part = jax.random.uniform(k_mix, (), mean.dtype)
+    use_uniform = (part < scales.uniform_weight) | ~components.usable
     if table_candidates is not None:
         uniform = table_candidates[jax.random.randint(k_uniform, (), 0, table_candidates.shape[0])]
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
@@ -323,16 +339,16 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     centre = board.leg_pose[j, :2] - rotation(theta) @ offset
     centre = centre + scales.table_xy * jax.random.normal(jax.random.fold_in(k_noise, 1), (2,), mean.dtype)
     data, _ = canonical_table_pose(jnp.concatenate([centre, theta[None]]))
-    k_use, k_where = jax.random.split(k_broad)
-    u = jax.random.uniform(k_where, (4,), mean.dtype)
-    broad_theta = (u[0] - 0.5) * TABLE_HEADING_PERIOD
-    broad_corner = jnp.minimum((4 * u[1]).astype(jnp.int32), 3)
-    r, angle = scales.corner_radius * jnp.sqrt(u[2]), 2 * jnp.pi * u[3]
+    u = jax.random.uniform(k_uniform, (7,), mean.dtype)  # 3 for the uniform part, 4 for the broad one
+    broad_theta = (u[3] - 0.5) * TABLE_HEADING_PERIOD
+    broad_corner = jnp.minimum((4 * u[4]).astype(jnp.int32), 3)
+    r, angle = scales.corner_radius * jnp.sqrt(u[5]), 2 * jnp.pi * u[6]
     point = board.leg_pose[j, :2] + r * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
     broad_offset = jnp.asarray(CORNER_SIGNS, table_size.dtype)[broad_corner] * table_size[:2] / 2
     broad = jnp.concatenate([point - rotation(broad_theta) @ broad_offset, broad_theta[None]])
-    data = jnp.where(jax.random.bernoulli(k_use, scales.table_broad_weight), broad, data)
-    return jnp.where(use_uniform, _sample_uniform(k_uniform, domain, TABLE_HEADING_PERIOD), data)
+    use_broad = part < scales.uniform_weight + (1 - scales.uniform_weight) * scales.table_broad_weight
+    data = jnp.where(use_broad, broad, data)
+    return jnp.where(use_uniform, _uniform_pose(u[:3], domain, TABLE_HEADING_PERIOD), data)
 
 
 def log_q_table(pose, board: Board, components: TableComponents, table_size, scales: ProposalScales, domain,
@@ -351,19 +367,24 @@ def log_q_table(pose, board: Board, components: TableComponents, table_size, sca
     quarter = jnp.arange(4) * (jnp.pi / 2)
     offset = jnp.asarray(CORNER_SIGNS, table_size.dtype) * table_size[:2] / 2  # [c, 2]
 
-    def log_data_at(theta):
-        """The data-driven density on the full circle at heading ``theta``."""
-        log_theta = log_wrapped_normal(theta - legs[:, None, 2] - quarter, scales.table_theta, 2 * jnp.pi)  # [K, q]
-        rotated = rotation(theta) @ offset.T  # [2, c]
-        log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
-                  + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
-        return jax.nn.logsumexp(components.log_p + log_theta[:, None, :] + log_xy[:, :, None])
-
-    # The canonical pose is reached from both half-turn copies of the table.
-    log_aligned = jnp.logaddexp(log_data_at(pose[2]), log_data_at(pose[2] + jnp.pi))
+    log_theta = log_wrapped_normal(pose[2] - legs[:, None, 2] - quarter, scales.table_theta, 2 * jnp.pi)  # [K, q]
+    rotated = rotation(pose[2]) @ offset.T  # [2, c]
+    log_xy = (_log_normal(pose[0], legs[:, 0, None] - rotated[0], scales.table_xy)
+              + _log_normal(pose[1], legs[:, 1, None] - rotated[1], scales.table_xy))  # [K, c]
+    # The canonical pose is reached from both half-turn copies of the table. The copy
+    # at theta + pi is the one at theta with corner c + 2 and quarter q + 2 (the
+    # rotation flips sign, and so does a corner's offset from its opposite), so both
+    # are one evaluation over the half-turn-symmetrised component weights.
+    # The sum factorises per orphan over corners and quarters: in linear scale with a
+    # maximum per orphan taken out, it costs 256 exponentials, as one copy would.
+    p = jnp.exp(components.log_p)  # [K, c, q]
+    p_sym = p + jnp.roll(p, (2, 2), (1, 2))
+    top_theta, top_xy = jnp.max(log_theta, -1, keepdims=True), jnp.max(log_xy, -1, keepdims=True)
+    inner = jnp.einsum("jcq,jq,jc->j", p_sym, jnp.exp(log_theta - top_theta), jnp.exp(log_xy - top_xy))
+    log_aligned = jax.nn.logsumexp(jnp.log(inner) + top_theta[:, 0] + top_xy[:, 0])
     # The broad part: orphan j (its marginal weight), a uniform corner within the radius
     # of it, a uniform heading; drawn on the canonical heading range directly.
-    corners = pose[:2, None] + rotation(pose[2]) @ offset.T  # [2, c]
+    corners = pose[:2, None] + rotated  # [2, c]
     near = ((corners[0] - legs[:, 0, None]) ** 2 + (corners[1] - legs[:, 1, None]) ** 2
             < scales.corner_radius**2)  # [K, c]
     row_p = jnp.exp(jax.nn.logsumexp(components.log_p, (1, 2)))  # [K]
