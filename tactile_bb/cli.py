@@ -1,11 +1,32 @@
-"""``tactile-bb``: the command line. It parses arguments and calls the library."""
+"""``tactile-bb``: the command line. It parses arguments and calls the library.
+
+Every error is one line on stderr: exit status 2 for a bad argument or input file
+(named in the message), 1 for a failure while working. Output folders are checked
+writable before any work starts, so a long computation never ends in a lost result.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import sys
 from pathlib import Path
+
+MAX_SEED = 2**32 - 1  # PRNG keys and NumPy generators both take any seed up to here
+
+
+def _seed(text: str) -> int:
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= seed <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must lie in [0, {MAX_SEED}], got {seed}")
+    return seed
+
+
+def _seeds(text: str) -> list[int]:
+    return [_seed(s.strip()) for s in text.split(",") if s.strip()]
 
 
 def _arena(spec: str):
@@ -25,15 +46,13 @@ def _noise(spec: str):
 
 
 def cmd_map(args) -> int:
+    from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.plotting import montage
-    from tactile_bb.sweep import write_json_atomic
-
     from tactile_bb.sim.contacts import noise_preset
 
     arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_folder(args.out)
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
     num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
     sensor = None
@@ -47,8 +66,8 @@ def cmd_map(args) -> int:
     label = f"{noise.name} noise" if sensor is None else "physical sensor"
     print(f"mapping {num_poses} poses ({label}, seed {args.seed}); the first run compiles ...", flush=True)
     result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
-    write_json_atomic(out / "map.json", {"tables": result.map_tables()})
-    write_json_atomic(out / "metrics.json", result.metrics)
+    write_json(out / "map.json", {"tables": result.map_tables()})
+    write_json(out / "metrics.json", result.metrics)
     montage(result, out / "map.png")
     m = result.metrics
     print(f"precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
@@ -59,6 +78,7 @@ def cmd_map(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from tactile_bb.files import check_output_folder
     from tactile_bb.mapping import MappingSettings
     from tactile_bb.plotting import plot_sweep
     from tactile_bb.sim.contacts import noise_preset
@@ -67,7 +87,10 @@ def cmd_sweep(args) -> int:
     noises = [n.strip() for n in args.noise.split(",") if n.strip()]
     for n in noises:
         noise_preset(n)  # fail early on an unknown preset
-    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    seeds = args.seeds
+    if not noises or not seeds:
+        raise ValueError("sweep: --noise and --seeds must each name at least one value")
+    check_output_folder(args.out)
     settings = MappingSettings.fast() if args.fast else MappingSettings()
     if args.arena == "random":
         from tactile_bb.sim.arena import random_arena
@@ -84,8 +107,11 @@ def cmd_sweep(args) -> int:
 def cmd_arena(args) -> int:
     from tactile_bb.sim.arena import paper_arena, random_arena, save_arena
 
+    from tactile_bb.files import check_output_folder
+
     if args.paper == args.random:
-        raise SystemExit("arena: give exactly one of --paper or --random")
+        raise ValueError("arena: give exactly one of --paper or --random")
+    check_output_folder(Path(args.out).parent, "--out's folder")
     arena = paper_arena() if args.paper else random_arena(args.seed, args.tables)
     save_arena(arena, args.out)
     print(f"wrote {args.out} ({len(arena.tables)} tables)")
@@ -93,8 +119,10 @@ def cmd_arena(args) -> int:
 
 
 def cmd_physics_dataset(args) -> int:
+    from tactile_bb.files import check_output_folder
     from tactile_bb.sim.datasets import orientation_dataset, radial_dataset, save_dataset
 
+    check_output_folder(args.out)
     make = radial_dataset if args.kind == "radial" else orientation_dataset
     print(f"simulating the {args.kind} dataset ({args.backend} backend, seed {args.seed}) ...", flush=True)
     data = make(seed=args.seed, repeats=args.repeats, backend=args.backend) if args.repeats else \
@@ -105,11 +133,13 @@ def cmd_physics_dataset(args) -> int:
 
 
 def cmd_sensing_report(args) -> int:
+    from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.sensing.report import format_report, sensing_report
     from tactile_bb.sim.datasets import load_dataset, orientation_dataset, radial_dataset, save_dataset
-    from tactile_bb.sweep import write_json_atomic
 
-    out = Path(args.out)
+    if args.data is not None and not Path(args.data).is_dir():
+        raise ValueError(f"--data: no such folder {args.data}")
+    out = check_output_folder(args.out)
     data = {}
     for kind, make in (("radial", radial_dataset), ("orientation", orientation_dataset)):
         path = Path(args.data) / f"{kind}.npz" if args.data else None
@@ -120,7 +150,7 @@ def cmd_sensing_report(args) -> int:
             data[kind] = make(seed=args.seed)
             save_dataset(data[kind], out, kind)
     report = sensing_report(data["radial"], data["orientation"], seed=args.seed)
-    write_json_atomic(out / "sensing.json", report)
+    write_json(out / "sensing.json", report)
     print(format_report(report))
     print(f"wrote {out / 'sensing.json'}")
     return 0
@@ -133,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("map", help="the paper's 400-pose mapping experiment")
     p.add_argument("--arena", default="paper", help="'paper' or an arena JSON file")
     p.add_argument("--noise", default="realistic", help="noiseless | realistic | noisy | 'sigma_r,sigma_theta'")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--acceptance", choices=("rjmcmc", "paper"), default="rjmcmc")
     p.add_argument("--sensor", choices=("geometric", "physics"), default="geometric",
                    help="reports from the geometric contact model with --noise, or from simulated whisker strain "
@@ -146,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arena", default="paper", help="'paper', an arena JSON file, or 'random' (one per seed)")
     p.add_argument("--tables", type=int, default=6, help="tables per random arena")
     p.add_argument("--noise", default="noiseless,realistic,noisy")
-    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--seeds", type=_seeds, default="0,1,2")
     p.add_argument("--fast", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_sweep)
@@ -154,14 +184,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("physics-dataset", help="simulate whisker strain datasets (MuJoCo)")
     p.add_argument("--kind", choices=("radial", "orientation"), required=True)
     p.add_argument("--backend", choices=("c", "mjx"), default="c")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--repeats", type=int, default=0, help="runs per point or angle (default: the paper's)")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_physics_dataset)
 
     p = sub.add_parser("sensing-report", help="cross-validate the paper's classifiers and ours")
     p.add_argument("--data", help="folder with radial.npz and orientation.npz (simulated if absent)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_sensing_report)
 
@@ -169,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper", action="store_true")
     p.add_argument("--random", action="store_true")
     p.add_argument("--tables", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_arena)
     return parser
@@ -182,9 +212,21 @@ def main(argv=None) -> int:
     use_cpu_cores(warn=False)  # batches spread over every CPU core (no effect on a GPU or once JAX started)
     try:
         return args.fn(args)
-    except ValueError as e:
+    except ValueError as e:  # a bad argument or input, named in the message
         print(f"tactile-bb: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"tactile-bb: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("tactile-bb: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line for the user; the traceback on request
+        if os.environ.get("TACTILE_BB_DEBUG"):
+            raise
+        print(f"tactile-bb: error: {type(e).__name__}: {e} (set TACTILE_BB_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -187,8 +187,11 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     bar.update()
     bar.set_postfix_str("polish")
     if settings.polish:
+        # On one device: the sampler's boards are bit-identical for any device split,
+        # but BFGS would amplify the last-bit differences of another shard layout.
         # The polish moves headings freely; the board's copy is the canonical one.
-        boards = canonical_board(_polish_jit(params, boards, shapelets, settings.polish_steps))
+        boards, polish_shapelets = jax.device_put((boards, shapelets), jax.devices()[0])
+        boards = canonical_board(_polish_jit(params, boards, polish_shapelets, settings.polish_steps))
     lap("polish", boards)
     bar.update()
     bar.set_postfix_str("scoring")

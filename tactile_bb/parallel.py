@@ -2,9 +2,10 @@
 
 XLA runs one CPU computation on one core; exposing the cores as separate CPU
 devices (``use_cpu_cores``) and splitting a batch's leading axis over them
-(``shard_batch``) lets the batched entry points (``evaluate_log_joint``,
-``anneal_many`` and so the 400-pose map) use all of them. Results do not depend on
-the split: batch elements never interact.
+(``shard_batch``, after ``pad_batch`` makes it divide) lets the batched entry points
+(``evaluate_log_joint``, ``anneal_many`` and so the 400-pose map) use all of them.
+Results do not depend on the split: batch elements never interact (tested
+bit-for-bit on 1, 2 and 4 devices).
 """
 
 from __future__ import annotations
@@ -34,6 +35,17 @@ def use_cpu_cores(count: int | None = None, warn: bool = True) -> bool:
                           stacklevel=2)
         return False
     return True
+
+
+def pad_batch(tree, batch_size: int):
+    """``tree`` with its leading axis padded to a multiple of the local device count by
+    repeating the last element (the caller drops the padding from the results)."""
+    count = len(jax.local_devices())
+    padded = -(-batch_size // count) * count
+    if padded == batch_size:
+        return tree
+    extra = padded - batch_size
+    return jax.tree.map(lambda x: jax.numpy.concatenate([x, jax.numpy.repeat(x[-1:], extra, 0)]), tree)
 
 
 def shard_batch(tree, batch_size: int | None = None):

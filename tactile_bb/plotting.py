@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
+from tactile_bb.files import atomic_write  # noqa: E402
 from tactile_bb.geometry import rect_corners  # noqa: E402
 
 
@@ -73,9 +74,15 @@ def montage(result, path=None, title=None):
     ax.set_title(title or f"{result.noise.name} noise: {m.get('map_tables', 0)} MAP tables, "
                  f"F1 {m.get('f1', float('nan')):.2f}, {m.get('phantoms', 0)} phantoms")
     if path is not None:
-        fig.savefig(path, dpi=120, bbox_inches="tight")
-        plt.close(fig)
+        save_figure(fig, path, bbox_inches="tight")
     return fig
+
+
+def save_figure(fig, path, **savefig_kw) -> None:
+    """Write ``fig`` as a PNG atomically (a killed run leaves the old file, not an empty
+    one) and close it."""
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120, **savefig_kw), binary=True)
+    plt.close(fig)
 
 
 def plot_sweep(rows, path=None, metrics=("precision", "recall", "f1")):
@@ -83,7 +90,8 @@ def plot_sweep(rows, path=None, metrics=("precision", "recall", "f1")):
     noises = list(dict.fromkeys(r["noise"] for r in rows))
     fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
     for ax, name in zip(axes[0], metrics):
-        values = [[float(r[name]) for r in rows if r["noise"] == n] for n in noises]
+        # Undefined scores come back from JSON as None.
+        values = [[math.nan if r[name] is None else float(r[name]) for r in rows if r["noise"] == n] for n in noises]
         means = [np.nanmean(v) for v in values]
         stds = [np.nanstd(v) for v in values]
         ax.errorbar(range(len(noises)), means, yerr=stds, marker="o", capsize=4)
@@ -92,6 +100,5 @@ def plot_sweep(rows, path=None, metrics=("precision", "recall", "f1")):
         ax.set_ylim(0, 1.05 if name in ("precision", "recall", "f1") else None)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
+        save_figure(fig, path)
     return fig

@@ -92,7 +92,7 @@ def score_mapping(result, params) -> dict:
             d = np.min(np.linalg.norm(xy[:, None] - corners[None], axis=-1), 1) if len(xy) else np.zeros(0)
             per_table.append(int(np.sum(d < reach)))
     per_table = np.asarray(per_table)
-    return {
+    metrics = {
         "precision": precision, "recall": recall, "f1": f1,
         "pose_error": float(pos_err.mean()) if len(pos_err) else float("nan"),
         "pose_error_unpolished": float(raw_err.mean()) if len(raw_err) else float("nan"),
@@ -108,6 +108,15 @@ def score_mapping(result, params) -> dict:
         "runtime_s": float(result.runtime_s),
         "settings": settings_dict(result),
     }
+    # Scores that are undefined stay NaN here (sweeps average them with nanmean) and
+    # are written as null (strict JSON), each with the reason it has no value.
+    reasons = {"precision": "no pose made a prediction", "recall": "no pose touched a table",
+               "pose_error": "no predicted table matched a true one",
+               "pose_error_unpolished": "no predicted table matched a true one",
+               "heading_error": "no predicted table matched a true one",
+               "shapelets_per_table_mean": "no table was predicted", "shapelets_per_table_std": "no table was predicted"}
+    metrics["undefined"] = {k: why for k, why in reasons.items() if math.isnan(metrics[k])}
+    return metrics
 
 
 def _corners(pose, width, breadth):

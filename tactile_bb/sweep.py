@@ -1,59 +1,116 @@
-"""Resumable batch sweeps over noise levels and seeds.
+"""Resumable, shareable batch sweeps over noise levels and seeds.
 
-Each finished configuration lands in ``DIR/runs/<noise>_seed<seed>.json`` through an
-atomic rename, so an interrupted sweep loses at most the run in progress and a rerun
-skips everything already on disk; ``sweep.csv`` is rebuilt from those files.
+A configuration is named by a hash of everything that determines its result (the
+arena's content, the noise model, the seed, the mapping settings, the model's
+constants and the package version): it lands in
+``DIR/runs/<noise>_seed<seed>_<hash>.json``, and a rerun reuses a file only when
+the hash inside it matches, so a sweep with other settings or another arena in the
+same folder computes its own results instead of reporting someone else's.
+
+Processes sharing ``DIR`` split the work: each configuration is claimed by an
+exclusive claim file before it is computed, and a claim whose process died is taken
+over. Every file is written atomically (``tactile_bb.files``), so a killed sweep
+loses only the run in progress; ``sweep.csv`` is rebuilt from the run files.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import json
-import os
-import tempfile
+import time
 from pathlib import Path
 
 from tqdm import tqdm
 
+from tactile_bb import __version__
+from tactile_bb.files import atomic_write, claim, clean_stale_temporaries, release, write_json
 from tactile_bb.mapping import MappingSettings, run_mapping
+from tactile_bb.params import ModelParams
+from tactile_bb.sim.contacts import noise_preset
 
 COLUMNS = ("noise", "seed", "precision", "recall", "f1", "pose_error", "pose_error_unpolished", "phantoms", "phantoms_near_walls",
            "tables_found", "map_tables", "runtime_s")
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write JSON so that readers see the old file or the new one, never half of it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def run_key(arena, noise, seed: int, settings: MappingSettings) -> dict:
+    """What determines a run's result, as plain JSON data."""
+    model = ModelParams.paper()
+    return {
+        "arena": arena.to_json(),
+        "noise": dataclasses.asdict(noise_preset(noise)),
+        "seed": int(seed),
+        "settings": json.loads(json.dumps(dataclasses.asdict(settings))),
+        "model": {f: float(getattr(model, f)) for f in model.__dataclass_fields__},
+        "version": __version__,
+    }
+
+
+def run_digest(key: dict) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _load_run(path: Path, digest: str):
+    """The stored row if ``path`` holds the run with ``digest``, else ``None``."""
+    try:
+        stored = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    return stored["row"] if stored.get("digest") == digest else None
 
 
 def run_sweep(arena, noises, seeds, out: str | Path, settings: MappingSettings = MappingSettings(),
-              progress: bool = True, run=run_mapping) -> list[dict]:
-    """Run every (noise, seed) not yet on disk under ``out``; return all rows.
+              progress: bool = True, run=run_mapping, poll_s: float = 1.0) -> list[dict]:
+    """Compute every (noise, seed) of this sweep not yet under ``out``; return all rows.
 
-    ``arena`` is an ``Arena`` or a function ``seed -> Arena`` (a random arena per seed)."""
+    ``arena`` is an ``Arena`` or a function ``seed -> Arena`` (a random arena per seed).
+    Configurations another live process has claimed are waited for, not recomputed."""
     out = Path(out)
     runs = out / "runs"
-    todo = [(n, s) for n in noises for s in seeds if not (runs / f"{n}_seed{s}.json").exists()]
-    for noise, seed in tqdm(todo, desc="sweep", disable=not progress):
-        result = run(arena(seed) if callable(arena) else arena, noise, seed, settings)
-        metrics = dict(result.metrics)
-        row = {k: metrics.get(k) for k in COLUMNS if k not in ("noise", "seed")}
-        row.update(noise=noise, seed=seed)
-        write_json_atomic(runs / f"{noise}_seed{seed}.json", {"row": row, "metrics": metrics})
-    rows = []
+    runs.mkdir(parents=True, exist_ok=True)
+    clean_stale_temporaries(out)
+    configs = []
     for noise in noises:
         for seed in seeds:
-            rows.append(json.loads((runs / f"{noise}_seed{seed}.json").read_text())["row"])
-    tmp = out / "sweep.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+            the_arena = arena(seed) if callable(arena) else arena
+            key = run_key(the_arena, noise, seed, settings)
+            digest = run_digest(key)
+            configs.append((noise, seed, the_arena, key, digest, runs / f"{noise}_seed{seed}_{digest}"))
+    rows: dict[int, dict] = {}
+    pending = list(range(len(configs)))
+    with tqdm(total=len(configs), desc="sweep", disable=not progress) as bar:
+        while pending:
+            waiting = []
+            for i in pending:
+                noise, seed, the_arena, key, digest, stem = configs[i]
+                row = _load_run(stem.with_suffix(".json"), digest)
+                if row is None and claim(stem.with_suffix(".claim")):
+                    try:
+                        row = _load_run(stem.with_suffix(".json"), digest)  # finished while we looked
+                        if row is None:
+                            result = run(the_arena, noise, seed, settings)
+                            metrics = dict(result.metrics)
+                            row = {k: metrics.get(k) for k in COLUMNS if k not in ("noise", "seed")}
+                            row.update(noise=noise, seed=seed)
+                            write_json(stem.with_suffix(".json"), {"digest": digest, "key": key, "row": row,
+                                                                   "metrics": metrics})
+                    finally:
+                        release(stem.with_suffix(".claim"))
+                if row is None:
+                    waiting.append(i)  # another process holds it
+                else:
+                    rows[i] = row
+                    bar.update()
+            if waiting:
+                time.sleep(poll_s)  # a claim whose owner died is retaken by claim() on the next pass
+            pending = waiting
+    ordered = [rows[i] for i in range(len(configs))]
+
+    def write_csv(f):
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
-        writer.writerows({k: r.get(k) for k in COLUMNS} for r in rows)  # rows of older runs may lack a column
-    os.replace(tmp, out / "sweep.csv")
-    return rows
+        writer.writerows({k: r.get(k) for k in COLUMNS} for r in ordered)  # rows of older runs may lack a column
+
+    atomic_write(out / "sweep.csv", write_csv)
+    return ordered

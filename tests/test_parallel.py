@@ -1,5 +1,6 @@
 """Spreading batches over CPU cores: importing starts no JAX backend, and a batch
-split over two CPU devices gives the same numbers as on one."""
+split over one, two or four CPU devices gives the same numbers (pytest-timeout, not a
+fixed subprocess timeout, bounds each test: load must not fail it)."""
 
 import json
 import subprocess
@@ -11,7 +12,7 @@ import pytest
 
 
 def _python(code: str) -> str:
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=500)
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True)
     if out.returncode:
         raise AssertionError(out.stderr[-3000:])
     return out.stdout.strip().splitlines()[-1]
@@ -26,43 +27,42 @@ def test_importing_the_package_starts_no_jax_backend():
     assert _python(code) == "False"
 
 
-@pytest.mark.timeout(600)
-def test_batch_split_over_two_cpu_devices_matches_one_device():
-    code = """
-        import json
-        import jax
-        from tactile_bb.parallel import use_cpu_cores
-        assert use_cpu_cores(2)
-        jax.config.update("jax_enable_x64", True)
-        import jax.numpy as jnp, numpy as np
-        import tactile_bb as tbb
-        from tactile_bb.inference import anneal_many, domain_around
-        from tactile_bb.inference.sampler import anneal_many_jit
-        from tactile_bb.models import Board
-        from tactile_bb.models.synthetic import random_scene
+_MAP_ON_DEVICES = """
+    import json, sys
+    import jax
+    from tactile_bb.parallel import use_cpu_cores
+    assert use_cpu_cores(int(sys.argv[1]))
+    import numpy as np
+    import tactile_bb as tbb
+    from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.models.synthetic import random_scene
+    from tactile_bb.sim.arena import paper_arena
 
-        params = tbb.ModelParams.paper()
-        rng = np.random.default_rng(3)
-        scenes = [random_scene(rng, num_tables=1, num_orphans=1, max_tables=4, max_legs=16) for _ in range(4)]
-        boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in scenes])
-        shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in scenes])
-        split = tbb.evaluate_log_joint(params, boards, shapelets)
-        whole = jax.jit(jax.vmap(lambda b, s: tbb.log_joint(params, b, s)))(boards, shapelets)
+    # 18 poses: 4 devices need the batch padded.
+    result = run_mapping(paper_arena(), "realistic", 0, MappingSettings.fast(grid=(3, 3, 2)))
+    rng = np.random.default_rng(3)
+    scenes = [random_scene(rng, num_tables=1, num_orphans=1, max_tables=4, max_legs=16) for _ in range(4)]
+    boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in scenes])
+    shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in scenes])
+    log_joint = tbb.evaluate_log_joint(tbb.ModelParams.paper(), boards, shapelets)
+    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s")}
+    print(json.dumps(dict(devices=len(jax.devices()), tables=result.tables.tolist(), raw=result.raw_tables.tolist(),
+                          active=result.tables_active.tolist(), metrics=metrics, log_joint=np.asarray(log_joint).tolist())))
+"""
 
-        keys = jax.random.split(jax.random.key(0), 4)
-        domains = jax.vmap(lambda s: domain_around(s, 8.0))(shapelets)
-        empty = Board.empty(4, 16, params)
-        schedule = jnp.linspace(0.2, 1.0, 30)
-        sharded = anneal_many(keys, params, shapelets, domains, empty, schedule, 2)
-        single = anneal_many_jit(keys, params, shapelets, domains, empty, schedule, 2, tbb.inference.SamplerConfig())
-        print(json.dumps(dict(
-            devices=len(jax.devices()),
-            log_joint_split=np.asarray(split).tolist(), log_joint_whole=np.asarray(whole).tolist(),
-            map_sharded=np.asarray(sharded.states.map_log_joint).tolist(),
-            map_single=np.asarray(single.states.map_log_joint).tolist(),
-            shards=len(sharded.states.map_log_joint.sharding.device_set))))
-    """
-    out = json.loads(_python(code))
-    assert out["devices"] == 2 and out["shards"] == 2
-    assert out["log_joint_split"] == pytest.approx(out["log_joint_whole"], rel=1e-12)
-    np.testing.assert_allclose(out["map_sharded"], out["map_single"], rtol=1e-9)
+
+@pytest.mark.timeout(900)
+def test_results_are_bit_identical_on_one_two_and_four_cpu_devices():
+    # What the README claims: the split of a batch over devices changes no number, the
+    # polished tables and the scores included.
+    runs = {}
+    for count in (1, 2, 4):
+        out = subprocess.run([sys.executable, "-c", textwrap.dedent(_MAP_ON_DEVICES), str(count)],
+                             capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr[-3000:]
+        runs[count] = json.loads(out.stdout.strip().splitlines()[-1])
+        assert runs[count]["devices"] == count
+    assert np.any(runs[1]["active"]), "the run should find some tables"
+    for count in (2, 4):
+        for key in ("tables", "raw", "active", "metrics", "log_joint"):
+            assert runs[count][key] == runs[1][key], (count, key)

@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference.tempering import TemperedTrace, run_tempered
 from tactile_bb.models import Board, canonical_board, validate_board, validate_shapelets
-from tactile_bb.parallel import shard_batch
+from tactile_bb.parallel import pad_batch, shard_batch
 
 
 class MoveStats(eqx.Module):
@@ -185,11 +185,38 @@ def anneal_many_jit(keys, params, shapelets, domains, board, schedule, num_chain
     return jax.vmap(one, in_axes=(0, 0, 0, None))(keys, shapelets, domains, shared)
 
 
+def _check_num_chains(num_chains) -> int:
+    if isinstance(num_chains, bool) or int(num_chains) != num_chains or int(num_chains) < 1:
+        raise ValueError(f"num_chains must be an integer >= 1, got {num_chains!r}")
+    return int(num_chains)
+
+
+def _check_schedule(schedule, name: str = "schedule") -> Float[Array, " T"]:
+    """A 1-D array of finite positive inverse temperatures."""
+    values = np.asarray(schedule, dtype=float)
+    if values.ndim != 1 or values.size == 0 or not np.all(np.isfinite(values) & (values > 0)):
+        raise ValueError(f"{name} must be a non-empty 1-D array of finite positive inverse temperatures")
+    return jnp.asarray(schedule)
+
+
+def _check_domains(domains, name: str = "domain") -> None:
+    """Boxes ``(xmin, xmax, ymin, ymax)`` (any leading shape), finite and non-empty."""
+    d = np.asarray(domains, dtype=float)
+    if d.shape[-1:] != (4,):
+        raise ValueError(f"{name} must have a last axis of 4 (xmin, xmax, ymin, ymax), got shape {d.shape}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"{name} must be finite")
+    bad = ~((d[..., 0] < d[..., 1]) & (d[..., 2] < d[..., 3]))
+    if np.any(bad):
+        where = np.argwhere(bad)[0].tolist() if bad.ndim else []
+        raise ValueError(f"{name}{where if where else ''} must have xmin < xmax and ymin < ymax, got {d[tuple(where)].tolist()}")
+
+
 def _check(problem: bb.Problem, board: Board, num_chains: int):
     validate_board(board)
     validate_shapelets(problem.shapelets)
-    if int(num_chains) < 1:
-        raise ValueError(f"num_chains must be >= 1, got {num_chains}")
+    _check_domains(problem.domain, "problem.domain")
+    _check_num_chains(num_chains)
     if board.table_pose.ndim != 2:
         raise ValueError(f"board must be a single board (no batch axes), got table_pose shape {board.table_pose.shape}")
 
@@ -199,9 +226,7 @@ def anneal(key: PRNGKeyArray, problem: bb.Problem, board: Board, schedule: Float
     """Annealed blackboard sampling: ``num_chains`` chains from ``board`` through the
     inverse temperatures ``schedule`` (one move per chain per step)."""
     _check(problem, board, num_chains)
-    schedule = jnp.asarray(schedule)
-    if schedule.ndim != 1 or not bool(jnp.all((schedule > 0) & jnp.isfinite(schedule))):
-        raise ValueError("schedule must be a 1-D array of positive inverse temperatures")
+    schedule = _check_schedule(schedule)
     return anneal_jit(key, problem, board, schedule, int(num_chains), config)
 
 
@@ -238,15 +263,23 @@ def anneal_many(keys: Key[Array, " B"], params, shapelets, domains: Float[Array,
     entry of ``keys``, of the shapelet queues ``shapelets [B, S]`` and of ``domains``;
     all in one compiled call. Results carry a leading batch axis."""
     validate_board(board)
+    if board.table_pose.ndim != 2:
+        raise ValueError(f"board must be a single board (no batch axes), got table_pose shape {board.table_pose.shape}")
     if keys.ndim != 1:
         raise ValueError(f"keys must be a 1-D batch of keys, got shape {keys.shape}")
     batch = shapelets.xy.shape[:-2]
     if batch != keys.shape or domains.shape != keys.shape + (4,):
         raise ValueError(f"shapelets batch {batch} and domains {domains.shape} must match keys {keys.shape}")
-    if int(num_chains) < 1:
-        raise ValueError(f"num_chains must be >= 1, got {num_chains}")
-    keys, shapelets, domains = shard_batch((keys, shapelets, domains))
-    return anneal_many_jit(keys, params, shapelets, domains, board, jnp.asarray(schedule), int(num_chains), config, record_trace)
+    validate_shapelets(shapelets)
+    _check_domains(domains, "domains")
+    num_chains = _check_num_chains(num_chains)
+    schedule = _check_schedule(schedule)
+    # Padded so that every device takes a share (the shared move key comes from keys[0],
+    # so padding at the end changes no problem's chain), then the padding is dropped.
+    size = keys.shape[0]
+    keys, shapelets, domains = shard_batch(pad_batch((keys, shapelets, domains), size))
+    result = anneal_many_jit(keys, params, shapelets, domains, board, schedule, num_chains, config, record_trace)
+    return jax.tree.map(lambda x: x[:size], result) if keys.shape[0] != size else result
 
 
 def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, ladder: Float[Array, " R"],
@@ -256,8 +289,8 @@ def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, lad
     ``num_chains`` independent ladders; neighbours swap every ``swap_every`` steps,
     even and odd pairs alternating. ``log_joint_trace`` is ``[T, R, C]`` in rung order."""
     _check(problem, board, num_chains)
-    ladder = jnp.asarray(ladder)
-    if ladder.ndim != 1 or not bool(jnp.all((ladder > 0) & (ladder <= 1))):
+    ladder = _check_schedule(ladder, "ladder")
+    if not bool(np.all(np.asarray(ladder) <= 1)):
         raise ValueError("ladder must be a 1-D array of inverse temperatures in (0, 1]")
     if int(swap_every) < 1:
         raise ValueError(f"swap_every must be >= 1, got {swap_every}")

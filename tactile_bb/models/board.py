@@ -204,9 +204,16 @@ class Shapelets(eqx.Module):
             raise ValueError(f"shapelets texture must have shape {theta.shape}, got {texture.shape}")
         if mask.shape != theta.shape:
             raise ValueError(f"shapelets mask must have shape {theta.shape}, got {mask.shape}")
-        live = mask
-        if not (np.all(np.isfinite(xy[live])) and np.all(np.isfinite(theta[live])) and np.all(np.isfinite(texture[live]))):
-            raise ValueError("shapelets coordinates must be finite (NaN or inf found)")
+        # Checked in the precision the arrays will have: 1e300 is finite in float64 and
+        # infinite in float32.
+        dtype = jnp.zeros(()).dtype
+        with np.errstate(over="ignore"):
+            xy, theta, texture = (np.asarray(a, dtype) for a in (xy, theta, texture))
+        for name, values in (("xy", xy), ("theta", theta), ("texture", texture)):
+            bad = ~np.isfinite(values[mask])
+            if np.any(bad):
+                index = int(np.flatnonzero(mask)[np.flatnonzero(bad.reshape(bad.shape[0], -1).any(-1))[0]])
+                raise ValueError(f"shapelets[{index}].{name} must be finite in {dtype} (NaN, inf or too large)")
         return cls(jnp.asarray(xy), jnp.asarray(theta), jnp.asarray(texture), jnp.asarray(mask))
 
 

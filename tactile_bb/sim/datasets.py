@@ -12,10 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from tactile_bb.files import atomic_write, write_json
 from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, body_whisk_runs, sweep_runs
 from tactile_bb.sim.physics import FULL_SCALE_RAD, Backend
 from tactile_bb.sim.whisker import WALL, WhiskerSpec
@@ -85,18 +87,37 @@ def _metadata(kind, seed, spec, robot, backend, noise_counts, **extra) -> dict:
 def save_dataset(data: dict, out: str | Path, name: str) -> tuple[Path, Path]:
     """Write ``out/name.npz`` (every array) and ``out/name.json`` (the metadata)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     arrays = {k: v for k, v in data.items() if k != "metadata"}
-    np.savez_compressed(out / f"{name}.npz", **arrays)
+    # The metadata first: a reader that finds the arrays finds their description too.
     meta = dict(data["metadata"], arrays={k: list(np.shape(v)) for k, v in arrays.items()})
-    (out / f"{name}.json").write_text(json.dumps(meta, indent=1) + "\n")
+    write_json(out / f"{name}.json", meta)
+    atomic_write(out / f"{name}.npz", lambda f: np.savez_compressed(f, **arrays), binary=True)
     return out / f"{name}.npz", out / f"{name}.json"
 
 
+DATASET_ARRAYS = ("counts",)  # what every dataset holds (sensing reads the strain counts)
+
+
 def load_dataset(path: str | Path) -> dict:
-    """Read a dataset written by ``save_dataset`` (give the ``.npz`` path)."""
+    """Read a dataset written by ``save_dataset`` (give the ``.npz`` path); a missing,
+    truncated or incomplete file is a ``ValueError`` naming it."""
     path = Path(path)
-    with np.load(path) as npz:
-        data = {k: npz[k] for k in npz.files}
-    data["metadata"] = json.loads(path.with_suffix(".json").read_text())
+    meta_path = path.with_suffix(".json")
+    try:
+        # Our own handle: np.load leaves its own open when the archive is broken.
+        with open(path, "rb") as f, np.load(f) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except FileNotFoundError:
+        raise ValueError(f"dataset: no such file {path}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"dataset: {path} is not a readable .npz ({type(e).__name__}: {e})") from None
+    for name in DATASET_ARRAYS:
+        if name not in data:
+            raise ValueError(f"dataset: {path} has no array {name!r} (it holds {sorted(data)})")
+    try:
+        data["metadata"] = json.loads(meta_path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"dataset: {path} has no metadata file {meta_path}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"dataset: {meta_path} is not valid JSON ({e})") from None
     return data
