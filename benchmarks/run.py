@@ -24,6 +24,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 import tactile_bb as tbb  # noqa: E402
+from tactile_bb.files import atomic_write, write_json  # noqa: E402
 from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
 
 use_cpu_cores()  # as the CLI does: batches spread over every core of a CPU
@@ -230,7 +231,7 @@ def write_results(new_rows, device):
     keys = {(r["name"], r["device"], r["batch"]) for r in new_rows}
     rows = [r for r in rows if (r["name"], r["device"], r["batch"]) not in keys] + new_rows
     rows.sort(key=lambda r: (r["device"], r["name"], r["batch"]))
-    path.write_text(json.dumps(rows, indent=1) + "\n")
+    write_json(path, rows)
     lines = ["# Benchmark results", "", "Written by `python benchmarks/run.py`; every number below was measured by it.", ""]
     for dev in sorted({r["device"] for r in rows}):
         dev_rows = [r for r in rows if r["device"] == dev]
@@ -255,7 +256,8 @@ def write_results(new_rows, device):
     notes = HERE / "NOTES.md"
     if notes.exists():
         lines += [notes.read_text()]
-    (HERE / "RESULTS.md").write_text("\n".join(lines))
+    text = "\n".join(lines)
+    atomic_write(HERE / "RESULTS.md", lambda f: f.write(text))
 
 
 def main(argv=None):

@@ -1,8 +1,27 @@
+import atexit
 import os
+import resource
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# One persistent compilation cache for the whole run, so that subprocess tests and
+# notebook kernels (which inherit the environment) reuse each other's compilations.
+_CACHE = tempfile.mkdtemp(prefix="tactile_bb_test_jax_cache_")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-import jax
+import jax  # noqa: E402
 
 # References are compared in float64 throughout the suite.
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_terminal_summary(terminalreporter):
+    # The suite is budgeted by CPU time (a loaded machine stretches wall time).
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    mine = own.ru_utime + own.ru_stime
+    theirs = children.ru_utime + children.ru_stime
+    terminalreporter.write_line(f"pytest CPU time: {(mine + theirs) / 60:.1f} min ({mine / 60:.1f} in pytest, "
+                                f"{theirs / 60:.1f} in subprocesses and notebook kernels)")

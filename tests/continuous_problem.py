@@ -124,6 +124,15 @@ class ExactStructure:
         self.leg_heading = _Mixture(leg_period, 0.2, 0.2)
         self.table_heading = _Mixture(table_period, 0.15, 0.3)
         self.child_heading = _Mixture(leg_period, 0.2, 0.3)
+        template = tbb.Board.empty(1, 2, problem.params)
+
+        def one(t, ta, lp, la, par, cor):
+            board = tbb.Board(t[None], template.table_size, template.table_texture, ta[None], lp,
+                              template.leg_width, template.leg_texture, par, cor, la)
+            lj = tbb.log_joint(problem.params, board, problem.shapelets)
+            return jnp.where(support_ok(problem, config, board), lj, -jnp.inf)
+
+        self._log_joints = jax.jit(jax.vmap(one))  # on the support; -inf off it
 
     # --- linked legs: near a shapelet, or anywhere in the box that holds them all
     def sample_leg(self, rng, n):
@@ -189,20 +198,9 @@ class ExactStructure:
     # --- the integrand
     def _log_f(self, tables, table_active, legs, leg_active, parent, corner, betas):
         """``beta * log_joint`` on the support and domain, for each beta: [len(betas), n]."""
-        problem, config, params = self.problem, self.config, self.params
-        template = tbb.Board.empty(1, 2, params)
-        dom = np.asarray(problem.domain)
-
-        @jax.jit
-        def one(t, ta, lp, la, par, cor):
-            board = tbb.Board(t[None], template.table_size, template.table_texture, ta[None], lp,
-                              template.leg_width, template.leg_texture, par, cor, la)
-            lj = tbb.log_joint(params, board, problem.shapelets)
-            return jnp.where(support_ok(problem, config, board), lj, -jnp.inf)
-
-        batched = jax.jit(jax.vmap(one))
+        dom = np.asarray(self.problem.domain)
         args = [jnp.asarray(a) for a in (tables, table_active, legs, leg_active, parent, corner)]
-        lj = np.concatenate([np.asarray(batched(*[a[i:i + 65536] for a in args]))
+        lj = np.concatenate([np.asarray(self._log_joints(*[a[i:i + 65536] for a in args]))
                              for i in range(0, tables.shape[0], 65536)])
 
         def inside(p):

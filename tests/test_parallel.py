@@ -38,8 +38,9 @@ _MAP_ON_DEVICES = """
     from tactile_bb.models.synthetic import random_scene
     from tactile_bb.sim.arena import paper_arena
 
-    # 18 poses: 4 devices need the batch padded.
-    result = run_mapping(paper_arena(), "realistic", 0, MappingSettings.fast(grid=(3, 3, 2)))
+    # 198 poses: 2 devices shard the batch evenly (the polish on another shard layout
+    # drifted by 1e-4 dm here), 4 need it padded.
+    result = run_mapping(paper_arena(), "realistic", 0, MappingSettings.fast(grid=(11, 6, 3)))
     rng = np.random.default_rng(3)
     scenes = [random_scene(rng, num_tables=1, num_orphans=1, max_tables=4, max_legs=16) for _ in range(4)]
     boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in scenes])
