@@ -159,13 +159,16 @@ def test_sweep_resumes_after_a_kill_without_recomputing(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         run_sweep(paper_arena(), ["noiseless", "realistic"], [0, 1], tmp_path, progress=False, run=counting)
-    done = sorted(p.name for p in (tmp_path / "runs").iterdir())
-    assert done == ["noiseless_seed0.json", "noiseless_seed1.json"]
-    before = (tmp_path / "runs" / "noiseless_seed0.json").read_text()
+    # Run files are named by configuration and the hash of what determines them; the
+    # killed run left neither a file nor its claim.
+    done = sorted((p.name.rsplit("_", 1)[0], p.suffix) for p in (tmp_path / "runs").iterdir())
+    assert done == [("noiseless_seed0", ".json"), ("noiseless_seed1", ".json")]
+    first = next((tmp_path / "runs").glob("noiseless_seed0_*.json"))
+    before = first.read_text()
     calls.clear()
     rows = run_sweep(paper_arena(), ["noiseless", "realistic"], [0, 1], tmp_path, progress=False, run=counting)
     assert calls == [("realistic", 0), ("realistic", 1)]
-    assert (tmp_path / "runs" / "noiseless_seed0.json").read_text() == before
+    assert first.read_text() == before
     assert len(rows) == 4 and (tmp_path / "sweep.csv").read_text().count("\n") == 5
 
 
