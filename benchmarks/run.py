@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import platform
 import sys
 import time
@@ -164,6 +165,49 @@ def bench_map(quick):
     return [("map_400_poses", 400, second, "s"), ("map_400_poses_compile", 400, max(first - second, 0.0), "s")]
 
 
+def bench_compile(quick):
+    """Where a first 400-pose map's compile time goes: for each compiled stage of
+    ``run_mapping`` (contacts, inference, polish), tracing and lowering to StableHLO,
+    then XLA's compile (``jax.stages``), on the map's own inputs."""
+    from tactile_bb.inference import domain_around
+    from tactile_bb.inference.sampler import anneal_many_jit
+    from tactile_bb.mapping import MappingSettings, _polish_jit, simulate_shapelets
+    from tactile_bb.models import Board, Shapelets
+    from tactile_bb.sim.arena import paper_arena, pose_grid
+    from tactile_bb.sim.contacts import Robot, noise_preset, whisker_contacts
+
+    arena, settings = paper_arena(), (MappingSettings.fast() if quick else MappingSettings())
+    params = tbb.ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
+                                   leg_width=arena.leg_width)
+    poses = pose_grid(arena, *settings.grid)
+    legs, walls = jnp.asarray(arena.leg_poses()), jnp.asarray(np.asarray(arena.walls, float))
+
+    def timed_stage(name, lower):
+        start = time.perf_counter()
+        lowered = lower()
+        traced = time.perf_counter() - start
+        start = time.perf_counter()
+        lowered.compile()
+        return [(f"map_compile_{name}_lower", poses.shape[0], traced, "s"),
+                (f"map_compile_{name}_xla", poses.shape[0], time.perf_counter() - start, "s")]
+
+    # Contacts first: simulating the shapelets below compiles that stage.
+    rows = timed_stage("contacts", lambda: jax.jit(whisker_contacts, static_argnums=0).lower(
+        Robot(), jnp.asarray(poses), legs, arena.leg_width, walls))
+    xy, theta, mask, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    dtype = jnp.zeros(()).dtype
+    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
+    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
+    empty = Board.empty(settings.max_tables, settings.max_legs, params)
+    keys = jax.random.split(jax.random.key(1), poses.shape[0])
+    boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (poses.shape[0],) + x.shape), empty)
+    rows += timed_stage("inference", lambda: anneal_many_jit.lower(
+        keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains, settings.sampler_config(),
+        False))
+    rows += timed_stage("polish", lambda: _polish_jit.lower(params, boards, shapelets, settings.polish_steps))
+    return rows
+
+
 def physics_inputs(batch, steps):
     """A post pressed across the whisker at a per-run depth: every run in contact."""
     from tactile_bb.sim.physics import planar_quat
@@ -211,6 +255,7 @@ BENCHES = {
                                            + ([65536] if jax.devices()[0].platform != "cpu" else [])), quick),
     "moves": bench_moves,
     "map": bench_map,
+    "compile": bench_compile,
     "physics": bench_physics,
 }
 

@@ -192,7 +192,9 @@ def _check_num_chains(num_chains) -> int:
 
 
 def _check_schedule(schedule, name: str = "schedule") -> Float[Array, " T"]:
-    """A 1-D array of finite positive inverse temperatures."""
+    """A 1-D array of finite positive inverse temperatures (traced values pass)."""
+    if isinstance(schedule, jax.core.Tracer):
+        return schedule
     values = np.asarray(schedule, dtype=float)
     if values.ndim != 1 or values.size == 0 or not np.all(np.isfinite(values) & (values > 0)):
         raise ValueError(f"{name} must be a non-empty 1-D array of finite positive inverse temperatures")
@@ -200,7 +202,10 @@ def _check_schedule(schedule, name: str = "schedule") -> Float[Array, " T"]:
 
 
 def _check_domains(domains, name: str = "domain") -> None:
-    """Boxes ``(xmin, xmax, ymin, ymax)`` (any leading shape), finite and non-empty."""
+    """Boxes ``(xmin, xmax, ymin, ymax)`` (any leading shape), finite and non-empty
+    (traced values pass, as in ``validate_board``)."""
+    if isinstance(domains, jax.core.Tracer):
+        return
     d = np.asarray(domains, dtype=float)
     if d.shape[-1:] != (4,):
         raise ValueError(f"{name} must have a last axis of 4 (xmin, xmax, ymin, ymax), got shape {d.shape}")
