@@ -23,7 +23,7 @@ from tactile_bb import cli
 from tactile_bb.files import atomic_write, check_output_folder, clean_stale_temporaries, write_json
 from tactile_bb.mapping import MappingSettings
 from tactile_bb.sim.arena import arena_from_json, paper_arena, random_arena
-from tactile_bb.sweep import run_sweep
+from tactile_bb.sweep import run_digest, run_key, run_sweep
 
 
 def _strict_load(path):
@@ -60,13 +60,14 @@ def test_a_sweep_never_reuses_another_configurations_result(tmp_path):
     third = _FakeRun()
     run_sweep(lambda s: random_arena(s, 2), ["realistic"], [0, 1], tmp_path, MappingSettings(), progress=False, run=third)
     assert third.calls == []
-    victim = sorted((tmp_path / "runs").glob("realistic_seed0_*.json"))[-1]
+    digest = run_digest(run_key(random_arena(0, 2), "realistic", 0, MappingSettings()))
+    victim = tmp_path / "runs" / f"realistic_seed0_{digest}.json"
     stored = json.loads(victim.read_text())
     stored["digest"] = "0" * 16
     victim.write_text(json.dumps(stored))
     fourth = _FakeRun()
     run_sweep(lambda s: random_arena(s, 2), ["realistic"], [0, 1], tmp_path, MappingSettings(), progress=False, run=fourth)
-    assert len(fourth.calls) <= 1
+    assert fourth.calls == [(2, "realistic", 0, MappingSettings().num_chains)]
     # Undefined scores are null in the run files and the CSV is complete.
     for path in (tmp_path / "runs").glob("*.json"):
         assert _strict_load(path)["row"]["precision"] is None
@@ -78,7 +79,7 @@ import json, os, sys, time
 from types import SimpleNamespace
 from tactile_bb.mapping import MappingSettings
 from tactile_bb.sim.arena import paper_arena
-from tactile_bb.sweep import run_sweep
+from tactile_bb.sweep import run_digest, run_key, run_sweep
 
 log = sys.argv[2]
 
