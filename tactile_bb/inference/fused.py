@@ -414,6 +414,8 @@ class FusedSamples(eqx.Module):
     leg_active: Bool[Array, "*n C M"]
     log_joint: Float[Array, "*n R C"]  # every rung, rung order
     num_tables: Int[Array, "*n R C"]
+    num_legs: Int[Array, "*n R C"]
+    num_walls: Int[Array, "*n R C"]
 
 
 class FusedRun(eqx.Module):
@@ -434,6 +436,14 @@ def _step(key, move_key, states: FusedState, problem, betas, config: FusedConfig
 
     verdicts, info = jax.lax.switch(move, [branch(p) for p in PROPOSERS])
     return apply_verdicts(states, verdicts), info
+
+
+def fused_step(key: PRNGKeyArray, states: FusedState, problem: FusedProblem, betas: Float[Array, " N"],
+               config: FusedConfig = FusedConfig()) -> tuple[FusedState, bb.MoveInfo]:
+    """One move of a flat batch of ``N`` chains, each at its own ``betas`` (the kernel
+    the tempered driver scans; the caches are not refreshed here)."""
+    k_step, k_move = jax.random.split(key)
+    return _step(k_step, k_move, states, problem, betas, config.for_model(problem.model))
 
 
 def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: int, thin: int, swap_every: int,
@@ -477,7 +487,8 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         in_rung = lambda x: x.reshape(R, C)[labels, jnp.arange(C)[None]]
         sample = FusedSamples(pick(b.table_pose), pick(b.table_active), pick(b.leg_pose), pick(b.leg_parent),
                               pick(b.leg_corner), pick(b.leg_active), in_rung(states.log_joint),
-                              in_rung(jnp.sum(b.table_active, -1)))
+                              in_rung(jnp.sum(b.table_active, -1)), in_rung(jnp.sum(b.leg_active, -1)),
+                              in_rung(jnp.sum(states.wall_active, -1)))
         return carry, sample
 
     zeros = jnp.zeros(NUM_MOVES)
@@ -497,6 +508,24 @@ def initial_states(problem: FusedProblem, arena: ArenaBoard, num_rungs: int, num
     """``num_rungs * num_chains`` chains at ``arena`` (state rows rung-major)."""
     state = eqx.filter_jit(init_fused)(problem, arena, config)
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rungs * num_chains,) + x.shape), state)
+
+
+def rung_ordered_states(run: FusedRun) -> FusedState:
+    """The run's final states with row ``r * C + c`` holding rung ``r`` of ladder ``c``:
+    the order ``run_fused`` reads, so that a continued run keeps every state at its
+    rung (restarting from ``run.states`` would reset the swaps' permutation)."""
+    labels = np.asarray(run.state_of_rung)
+    R, C = labels.shape
+    rows = (labels * C + np.arange(C)[None]).reshape(-1)
+    return jax.tree.map(lambda x: x[rows], run.states)
+
+
+def concatenate_runs(first: FusedRun, second: FusedRun) -> FusedRun:
+    """One run from ``first`` and its continuation ``second`` (started from
+    ``rung_ordered_states(first)``): samples end to end, counts summed."""
+    samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 0), first.samples, second.samples)
+    stats = jax.tree.map(lambda a, b: a + b, first.stats, second.stats)
+    return FusedRun(second.states, second.state_of_rung, samples, stats)
 
 
 def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladder: Float[Array, " R"],
