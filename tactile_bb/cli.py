@@ -93,7 +93,7 @@ def cmd_map(args) -> int:
     print(f"fused map: precision {show(f['precision'])}  recall {show(f['recall'])}  f1 {show(f['f1'])}  "
           f"tables {f['map_tables']} (found {f['tables_found']}/{f['tables']})  phantoms {f['phantoms']} "
           f"({f['phantoms_near_walls']} near walls)  centre error {show(f['centre_error'])} dm  "
-          f"R-hat {show(f['rhat_num_tables'])}  {f['runtime_s']:.1f} s")
+          f"R-hat {show(f['rhat_num_tables'])} after {f['rounds']} round(s)  {f['runtime_s']:.1f} s")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
 

@@ -96,7 +96,9 @@ def fused_map_figure(result, path=None, title=None):
         angle = math.degrees(math.atan2(vectors[1, -1], vectors[0, -1]))
         ax.add_patch(Ellipse(table["pose"][:2], 4 * math.sqrt(values[-1]), 4 * math.sqrt(values[0]), angle=angle,
                              fill=False, edgecolor="tab:red", lw=1))
-        ax.annotate(f"{p:.2f}", table["pose"][:2], ha="center", va="center", fontsize=7)
+        # Above the centre, on a light patch: the ellipse sits on the centre itself.
+        ax.annotate(f"{p:.2f}", table["pose"][:2], xytext=(0, 8), textcoords="offset points", ha="center",
+                    va="bottom", fontsize=7, bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
     for x1, y1, x2, y2 in result.walls:
         ax.plot([x1, x2], [y1, y2], color="tab:orange", lw=2.5, solid_capstyle="butt")
     ax.plot(result.poses[:, 0], result.poses[:, 1], "-", color="0.85", lw=0.5, zorder=0)

@@ -8,8 +8,11 @@ posterior samples -> the map (``summarise``): tables clustered across samples, e
 with its existence probability (the fraction of samples holding it), mean pose and
 pose covariance, and its legs; the wall pieces of the best chain.
 
-``run_fused_mapping`` does all of it in one batch; ``FusedMapper`` does it along the
-trajectory, one stretch of poses at a time, each run warm-started from the last.
+``run_fused_mapping`` does all of it in one batch, continuing the chains (one
+compiled run, rounds of ``num_samples`` records) until the R-hat of the table count
+over the ladders reaches ``target_rhat`` or ``max_rounds`` ran; ``FusedMapper`` does
+it along the trajectory, one stretch of poses at a time, each run warm-started from
+the last with every state kept at its rung.
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import geometric_ladder, rhat
 from tactile_bb.inference import proposals as Q
-from tactile_bb.inference.fused import FusedConfig, FusedProblem, FusedRun, initial_states, run_fused
+from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
+                                       rung_ordered_states, run_fused)
 from tactile_bb.mapping.per_pose import model_params, report_noise, simulate_reports
 from tactile_bb.mapping.stages import Stages
 from tactile_bb.mapping.scoring import distance_to_walls, heading_error, inside_walls, match_tables
@@ -44,8 +48,9 @@ class FusedSettings:
     ``walls``, ``free_space`` and ``side_rule`` choose the model (the ablation turns
     them off one at a time); the rest size the boards and the tempering run: ``num_rungs``
     inverse temperatures from 1 down to ``beta_min``, ``num_chains`` ladders, and
-    ``num_samples`` records ``thin`` steps apart, of which the first ``burn_in``
-    fraction is discarded."""
+    ``num_samples`` records ``thin`` steps apart per round, up to ``max_rounds``
+    rounds until the table count's R-hat is at most ``target_rhat``; the first
+    ``burn_in`` fraction of all records is discarded."""
 
     walls: bool = True
     free_space: bool = True
@@ -56,21 +61,27 @@ class FusedSettings:
     num_rungs: int = 4
     beta_min: float = 0.3
     num_chains: int = 4
-    num_samples: int = 300
+    num_samples: int = 150
     thin: int = 50
     burn_in: float = 0.5
+    # The run is continued, num_samples records at a time, until the R-hat of the
+    # table count at beta = 1 is at most target_rhat or max_rounds ran.
+    target_rhat: float = 1.1
+    max_rounds: int = 8
     existence_threshold: float = 0.5
     match_distance: float = 1.0
     match_angle: float = 0.25
     grid: tuple[int, int, int] = (10, 10, 4)
 
     def __post_init__(self):
-        for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin"):
+        for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "max_rounds"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"FusedSettings.{name} must be an integer >= 1, got {value!r}")
         if not 0 < self.beta_min <= 1:
             raise ValueError(f"FusedSettings.beta_min must lie in (0, 1], got {self.beta_min}")
+        if not self.target_rhat >= 1:
+            raise ValueError(f"FusedSettings.target_rhat must be >= 1, got {self.target_rhat}")
         if not 0 <= self.burn_in < 1:
             raise ValueError(f"FusedSettings.burn_in must lie in [0, 1), got {self.burn_in}")
         if not 0 < self.existence_threshold <= 1:
@@ -81,7 +92,7 @@ class FusedSettings:
     @classmethod
     def fast(cls, **kw) -> "FusedSettings":
         """A cheap setting for tests and notebooks."""
-        return cls(**{"num_chains": 2, "num_rungs": 2, "num_samples": 120, "thin": 40, **kw})
+        return cls(**{"num_chains": 2, "num_rungs": 2, "num_samples": 120, "thin": 40, "max_rounds": 1, **kw})
 
     def model(self, params: ModelParams) -> ArenaModel:
         """The arena model; its factors reach as far as the likelihood's spread needs
@@ -161,7 +172,8 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     most probable first) and diagnostics (R-hat of the table count over ladders,
     swap and move rates, overflow)."""
     samples = jax.tree.map(np.asarray, run.samples)
-    start = int(settings.burn_in * samples.table_active.shape[0])
+    records = samples.table_active.shape[0]
+    start = int(settings.burn_in * records)
     samples = jax.tree.map(lambda x: x[start:], samples)
     active = samples.table_active  # [N, C, K]
     draws = active.shape[0] * active.shape[1]
@@ -186,9 +198,9 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
                        "covariance": np.asarray(cov, float).tolist(),
                        "legs": _cluster_legs(samples, rows[members]), "samples": int(len(members))})
     tables = sorted((t for t in tables if t["existence"] >= 0.05), key=lambda t: -t["existence"])
-    num_tables = samples.num_tables[:, 0]  # [N, C] at beta = 1
     diagnostics = {
-        "rhat_num_tables": float(rhat(num_tables.T.astype(float))) if num_tables.shape[1] > 1 else float("nan"),
+        "rhat_num_tables": table_count_rhat(run, settings.burn_in),
+        "rounds": records // settings.num_samples,
         "swap_rates": run.stats.swap_rates(),
         "acceptance": run.stats.acceptance(),
         "capacity_overflow": int(np.asarray(run.stats.overflow)),
@@ -253,8 +265,10 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     data, grid_overflow = arena_data(xy, theta, touched, free, domain, model.cell)
     obj = np.asarray(contacts.obj).reshape(-1)[touched]
     xy, theta = xy[touched], theta[touched]
-    stages.begin(f"inference ({len(theta)} reports, {settings.num_rungs} x {settings.num_chains} chains)")
-    run = _sample(k_fused, model, data, settings, None)
+    label = f"inference ({len(theta)} reports, {settings.num_rungs} x {settings.num_chains} chains)"
+    stages.begin(label)
+    run = _sample_until_mixed(k_fused, model, data, settings, None,
+                              lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"))
     stages.end("inference", run.states.log_joint)
     stages.begin("summary")
     tables, diagnostics = summarise(run, settings)
@@ -271,9 +285,37 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     return result
 
 
+def table_count_rhat(run: FusedRun, burn_in: float) -> float:
+    """R-hat over the ladders of the number of tables at beta = 1, after burn-in (1.0
+    when every draw agrees; NaN with a single ladder)."""
+    counts = np.asarray(run.samples.num_tables)[:, 0]  # [N, C]
+    counts = counts[int(burn_in * counts.shape[0]):].T.astype(float)
+    if counts.shape[0] < 2:
+        return float("nan")
+    if np.all(counts == counts.flat[0]):
+        return 1.0
+    return float(rhat(counts))
+
+
+def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
+                        on_round=lambda index, rhat: None) -> FusedRun:
+    """``_sample``, continued from the rung-ordered states while the table count's R-hat
+    exceeds ``target_rhat`` (at most ``max_rounds`` rounds, one compiled run);
+    ``on_round(rounds_done, rhat)`` hears of each further round before it runs."""
+    run = _sample(key, model, data, settings, previous)
+    for round_index in range(1, settings.max_rounds):
+        rhat_now = table_count_rhat(run, settings.burn_in)
+        if not rhat_now > settings.target_rhat:  # NaN: one ladder, nothing to compare
+            break
+        on_round(round_index, rhat_now)
+        more = _sample(jax.random.fold_in(key, round_index), model, data, settings, rung_ordered_states(run))
+        run = concatenate_runs(run, more)
+    return run
+
+
 def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:
     problem = FusedProblem(model, data)
-    config = fused_config(settings)
+    config = fused_config(settings, model.params)
     if previous is None:
         empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, model.params)
         states = initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
@@ -283,11 +325,26 @@ def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous) -> 
     return run_fused(key, problem, states, ladder, settings.num_samples, settings.thin, config=config)
 
 
-def fused_config(settings: FusedSettings) -> FusedConfig:
+def fused_config(settings: FusedSettings, params: ModelParams | None = None) -> FusedConfig:
     """The sampler's settings: the table proposal compares every orphan pair of the
-    board (the per-pose default of 16 orphans would turn it uniform on an arena)."""
-    scales = Q.ProposalScales(max_partners=settings.max_legs)
-    return FusedConfig(base=bb.SamplerConfig(scales=scales))
+    board (the per-pose default of 16 orphans would turn it uniform on an arena).
+
+    The proposal spreads are tuned to the paper's likelihood spreads; a model with
+    wider ones (``params``, noisy reports) widens them in proportion, positions by
+    ``sigma_r`` and headings by ``sigma_theta``: a leg born from one report a quarter
+    radian off would otherwise walk back in steps of 0.03 rad."""
+    paper = ModelParams.paper()
+    r = 1.0 if params is None else max(1.0, float(params.sigma_r) / float(paper.sigma_r))
+    a = 1.0 if params is None else max(1.0, float(params.sigma_theta) / float(paper.sigma_theta))
+    d = Q.ProposalScales()
+    scales = Q.ProposalScales(
+        birth_xy=d.birth_xy * r, birth_theta=d.birth_theta * a, child_xy=d.child_xy * r, child_theta=d.child_theta * a,
+        table_xy=d.table_xy * r, table_theta=d.table_theta * a, walk_leg_xy=d.walk_leg_xy * r,
+        walk_leg_theta=d.walk_leg_theta * a, walk_table_xy=d.walk_table_xy * r, walk_table_theta=d.walk_table_theta * a,
+        max_partners=settings.max_legs)
+    w = FusedConfig()
+    return FusedConfig(base=bb.SamplerConfig(scales=scales), wall_normal_xy=w.wall_normal_xy * r,
+                       wall_theta=w.wall_theta * a, wall_walk_xy=w.wall_walk_xy * r, wall_walk_theta=w.wall_walk_theta * a)
 
 
 class FusedMapper:
@@ -317,7 +374,8 @@ class FusedMapper:
         self.capacity = build_grid(self.xy, self.touched.reshape(-1), self.domain, self.model.cell)[0].cells.shape[2]
 
     def update(self, upto: int) -> FusedRun:
-        """Run the chains on the data of poses ``0 .. upto - 1``."""
+        """Run the chains on the data of poses ``0 .. upto - 1`` (until mixed, as
+        ``run_fused_mapping`` does; ``max_rounds=1`` makes each update one round)."""
         if not 0 < upto <= self.poses.shape[0]:
             raise ValueError(f"upto must lie in [1, {self.poses.shape[0]}], got {upto}")
         mask = np.zeros(self.touched.shape, bool)
@@ -325,8 +383,8 @@ class FusedMapper:
         free = free_space(self.contacts, self.poses, self.robot, self.domain, upto)
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), free, self.domain, self.model.cell, self.capacity)
         key = jax.random.fold_in(self.key, self.updates)
-        self.run = _sample(key, self.model, data, self.settings, self.states)
-        self.states = self.run.states
+        self.run = _sample_until_mixed(key, self.model, data, self.settings, self.states)
+        self.states = rung_ordered_states(self.run)
         self.updates += 1
         return self.run
 
