@@ -13,12 +13,33 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # References are compared in float64 throughout the suite.
 jax.config.update("jax_enable_x64", True)
 
 
+_CPU_BY_TEST: dict[str, float] = {}
+
+
+def _cpu_seconds() -> float:
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    start = _cpu_seconds()
+    yield
+    _CPU_BY_TEST[item.nodeid] = _cpu_seconds() - start
+
+
 def pytest_terminal_summary(terminalreporter):
+    top = sorted(_CPU_BY_TEST.items(), key=lambda kv: -kv[1])[:25]
+    if top:
+        terminalreporter.write_line("CPU time of the costliest tests (s, setup and subprocesses included):")
+        for nodeid, seconds in top:
+            terminalreporter.write_line(f"  {seconds:7.1f}  {nodeid}")
     # The suite is budgeted by CPU time (a loaded machine stretches wall time).
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     mine = own.ru_utime + own.ru_stime

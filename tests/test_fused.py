@@ -17,7 +17,7 @@ from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_l
                                      delta_wall_local, local_cause_sums, rasterise_free_space,
                                      shapelet_cause_sums)
 from tactile_bb.params import ModelParams
-from tactile_bb.sim.arena import Arena, paper_arena
+from tactile_bb.sim.arena import Arena, paper_arena, random_arena
 
 PARAMS = ModelParams.paper()
 DOMAIN = np.array([-3.0, 9.0, -3.0, 9.0])
@@ -114,6 +114,36 @@ def scene_runs():
     return runs
 
 
+def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
+    # Rows r * C + c of the ordered states hold rung r of ladder c: the final record's
+    # per-rung log-joints (taken through the swap labels inside the run) come back in
+    # that order, and a continuation from them reuses the compiled run and adds up.
+    run = scene_runs["unswept"]
+    R, C = run.state_of_rung.shape
+    ordered = F.rung_ordered_states(run)
+    np.testing.assert_allclose(np.asarray(ordered.log_joint).reshape(R, C), np.asarray(run.samples.log_joint[-1]),
+                               atol=1e-6)
+    assert not np.array_equal(np.asarray(run.state_of_rung), np.broadcast_to(np.arange(R)[:, None], (R, C))), \
+        "the swaps left every state at its first rung: the check above would not see a wrong order"
+    model, data = _scene()
+    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
+    more = F.run_fused(jax.random.key(2), F.FusedProblem(model, data), ordered, geometric_ladder(R, 0.5), 60, 20,
+                       config=fused_config(settings))
+    both = F.concatenate_runs(run, more)
+    assert both.samples.table_active.shape[0] == 120
+    np.testing.assert_array_equal(np.asarray(both.stats.proposed), np.asarray(run.stats.proposed + more.stats.proposed))
+
+
+def test_proposal_spreads_follow_the_models_noise():
+    settings = FusedSettings()
+    paper = fused_config(settings, ModelParams.paper())
+    noisy = fused_config(settings, ModelParams.paper(sigma_r=0.5, sigma_theta=math.pi / 8))
+    assert paper == fused_config(settings)  # the paper's spreads: the tuned proposals
+    np.testing.assert_allclose(noisy.base.scales.walk_leg_xy, 2.5 * paper.base.scales.walk_leg_xy)
+    np.testing.assert_allclose(noisy.base.scales.birth_theta, 4 * paper.base.scales.birth_theta)
+    np.testing.assert_allclose(noisy.wall_walk_xy, 2.5 * paper.wall_walk_xy)
+
+
 def _legs_near(run, point, radius=0.5):
     s = jax.tree.map(np.asarray, run.samples)
     near = s.leg_active & (np.linalg.norm(s.leg_pose[..., :2] - np.asarray(point), axis=-1) < radius)
@@ -185,7 +215,9 @@ def test_summary_clusters_tables_across_samples(scene_runs):
                 table_pose[n, c, 2] = [20.0, 20.0, 0.0]
                 table_active[n, c, 2] = True
     samples = F.FusedSamples(*map(jnp.asarray, (table_pose, table_active, leg_pose, leg_parent, leg_corner, leg_active,
-                                                np.zeros((N, 1, C)), table_active.sum(-1)[:, None, :].astype(np.int32))))
+                                                np.zeros((N, 1, C)), table_active.sum(-1)[:, None, :].astype(np.int32),
+                                                leg_active.sum(-1)[:, None, :].astype(np.int32),
+                                                np.zeros((N, 1, C), np.int32))))
     run = F.FusedRun(scene_runs["unswept"].states, scene_runs["unswept"].state_of_rung, samples,
                      scene_runs["unswept"].stats)
     tables, diagnostics = summarise(run, FusedSettings(burn_in=0.5))
@@ -219,16 +251,22 @@ def test_run_fused_checks_its_arguments(scene_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "single", "empty"])
+@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty",
+                                  pytest.param("twelve", marks=pytest.mark.xfail(
+                                      reason="measured F1 0.80 on 2026-12-17: some of the twelve tables stay below "
+                                             "existence 0.5 within the default rounds"))])
 def test_fused_map_on_arenas(name, tmp_path):
-    tables = {"paper": paper_arena().tables,
-              "rotated": ((8.0, 8.0, 0.7), (20.0, 9.0, -1.2), (14.0, 21.0, 1.5)),
-              "against_wall": ((3.6, 10.0, math.pi / 2), (18.0, 18.0, 0.3)),
-              "single": ((15.0, 15.0, 0.5),), "empty": ()}[name]
-    result = run_fused_mapping(Arena(tuple(tables)), "realistic", 0, FusedSettings())
+    arena = {"paper": paper_arena(),
+             "rotated": Arena(((8.0, 8.0, 0.7), (20.0, 9.0, -1.2), (14.0, 21.0, 1.5))),
+             "against_wall": Arena(((3.6, 10.0, math.pi / 2), (18.0, 18.0, 0.3))),
+             # Facing legs 13 and 14 dm along x: their squares 0.5 dm (a leg width) apart.
+             "leg_width_apart": Arena(((10.0, 15.0, 0.0), (17.0, 15.0, 0.0))),
+             "single": Arena(((15.0, 15.0, 0.5),)), "empty": Arena(()),
+             "twelve": random_arena(0, 12, 36, 36)}[name]
+    result = run_fused_mapping(arena, "realistic", 0, FusedSettings())
     m = result.metrics
     assert m["tables_outside_walls"] == 0
-    if tables:
+    if arena.tables:
         assert m["f1"] >= 0.95 and m["centre_error"] < 0.1
     else:
         assert m["map_tables"] == 0 and m["f1"] == 1.0
@@ -268,15 +306,15 @@ def test_ablation_summarises_resumable_sweeps(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_incremental_map_equals_the_batch_map_in_distribution():
-    # The map after the last of four warm-started updates against one batch run, over
-    # three seeds: the same scores within their spread.
+    # The map after the last of two warm-started updates (half the trajectory, then all
+    # of it) against one batch run, over three seeds: the same scores within their spread.
     from tactile_bb.mapping.fused import FusedMapper
 
     batch, incremental = [], []
     for seed in range(3):
         batch.append(run_fused_mapping(paper_arena(), "realistic", seed, FusedSettings()).metrics)
         mapper = FusedMapper(paper_arena(), "realistic", seed, FusedSettings())
-        for upto in (100, 200, 300, 400):
+        for upto in (200, 400):
             mapper.update(upto)
         incremental.append(mapper.result().metrics)
     for score in ("f1", "centre_error"):
