@@ -8,6 +8,7 @@ rows measured side by side in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -215,13 +216,20 @@ def bench_fused_map(quick):
     from tactile_bb.sim.arena import paper_arena
 
     settings = FusedSettings.fast() if quick else FusedSettings()
+    one_round = dataclasses.replace(settings, max_rounds=1)
+    # The first run (one round) compiles; the rounds of the default run reuse it.
     start = time.perf_counter()
-    run_fused_mapping(paper_arena(), "realistic", 0, settings)
+    run_fused_mapping(paper_arena(), "realistic", 0, one_round)
     first = time.perf_counter() - start
     start = time.perf_counter()
-    run_fused_mapping(paper_arena(), "realistic", 1, settings)
+    run_fused_mapping(paper_arena(), "realistic", 1, one_round)
     second = time.perf_counter() - start
-    return [("map_fused_400_poses", 400, second, "s"), ("map_fused_400_poses_compile", 400, max(first - second, 0.0), "s")]
+    start = time.perf_counter()
+    rounds = run_fused_mapping(paper_arena(), "realistic", 1, settings).diagnostics["rounds"]
+    default = time.perf_counter() - start
+    return [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, rounds, "rounds"),
+            ("map_fused_400_poses_one_round", 400, second, "s"),
+            ("map_fused_400_poses_compile", 400, max(first - second, 0.0), "s")]
 
 
 def bench_fused_moves(quick):
@@ -263,8 +271,7 @@ def bench_fused_moves(quick):
         def run(key, states=states):
             # The sampler's step alone, scanned: a run's final refresh would dominate.
             def body(states, k):
-                k_step, k_move = jax.random.split(k)
-                return F._step(k_step, k_move, states, problem, betas, config)[0], None
+                return F.fused_step(k, states, problem, betas, config)[0], None
             return jax.lax.scan(body, states, jax.random.split(key, steps))[0].log_joint
 
         rows.append(("fused_move_cost", count, timed(run, jax.random.key(1), repeats=3) / (steps * chains), "s/move"))
