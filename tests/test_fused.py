@@ -305,6 +305,7 @@ def test_ablation_summarises_resumable_sweeps(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)
 def test_incremental_map_equals_the_batch_map_in_distribution():
     # The map after the last of two warm-started updates (half the trajectory, then all
     # of it) against one batch run, over three seeds: the same scores within their spread.
