@@ -22,9 +22,14 @@ jax.config.update("jax_enable_x64", True)
 _CPU_BY_TEST: dict[str, float] = {}
 
 
-def _cpu_seconds() -> float:
+def _cpu_split() -> tuple[float, float]:
+    """CPU seconds of this process and of its waited-for children."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    return own.ru_utime + own.ru_stime, children.ru_utime + children.ru_stime
+
+
+def _cpu_seconds() -> float:
+    return sum(_cpu_split())
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -41,8 +46,6 @@ def pytest_terminal_summary(terminalreporter):
         for nodeid, seconds in top:
             terminalreporter.write_line(f"  {seconds:7.1f}  {nodeid}")
     # The suite is budgeted by CPU time (a loaded machine stretches wall time).
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    mine = own.ru_utime + own.ru_stime
-    theirs = children.ru_utime + children.ru_stime
+    mine, theirs = _cpu_split()
     terminalreporter.write_line(f"pytest CPU time: {(mine + theirs) / 60:.1f} min ({mine / 60:.1f} in pytest, "
                                 f"{theirs / 60:.1f} in subprocesses and notebook kernels)")

@@ -336,15 +336,13 @@ def fused_config(settings: FusedSettings, params: ModelParams | None = None) -> 
     paper = ModelParams.paper()
     r = 1.0 if params is None else max(1.0, float(params.sigma_r) / float(paper.sigma_r))
     a = 1.0 if params is None else max(1.0, float(params.sigma_theta) / float(paper.sigma_theta))
-    d = Q.ProposalScales()
-    scales = Q.ProposalScales(
-        birth_xy=d.birth_xy * r, birth_theta=d.birth_theta * a, child_xy=d.child_xy * r, child_theta=d.child_theta * a,
-        table_xy=d.table_xy * r, table_theta=d.table_theta * a, walk_leg_xy=d.walk_leg_xy * r,
-        walk_leg_theta=d.walk_leg_theta * a, walk_table_xy=d.walk_table_xy * r, walk_table_theta=d.walk_table_theta * a,
-        max_partners=settings.max_legs)
-    w = FusedConfig()
-    return FusedConfig(base=bb.SamplerConfig(scales=scales), wall_normal_xy=w.wall_normal_xy * r,
-                       wall_theta=w.wall_theta * a, wall_walk_xy=w.wall_walk_xy * r, wall_walk_theta=w.wall_walk_theta * a)
+
+    def widened(spreads):  # every "*_xy" spread by r, every "*_theta" spread by a
+        return {f.name: getattr(spreads, f.name) * (r if f.name.endswith("_xy") else a)
+                for f in dataclasses.fields(spreads) if f.name.endswith(("_xy", "_theta"))}
+
+    scales = Q.ProposalScales(max_partners=settings.max_legs, **widened(Q.ProposalScales()))
+    return FusedConfig(base=bb.SamplerConfig(scales=scales), **widened(FusedConfig()))
 
 
 class FusedMapper:
