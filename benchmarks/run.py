@@ -30,8 +30,8 @@ from tactile_bb.files import atomic_write, write_json  # noqa: E402
 from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
 
 use_cpu_cores()  # as the CLI does: batches spread over every core of a CPU
-from tactile_bb.inference import Problem, SamplerConfig, init_states  # noqa: E402
-from tactile_bb.inference.reference import reference_sampler  # noqa: E402
+from tactile_bb.inference import Problem, SamplerConfig  # noqa: E402
+from tactile_bb.inference.reference import reference_chains  # noqa: E402
 from tactile_bb.inference.sampler import _anneal  # noqa: E402
 from tactile_bb.models import delta_leg, leg_row, log_joint, shapelet_cause_sums  # noqa: E402
 from tactile_bb.models.synthetic import random_scene  # noqa: E402
@@ -120,22 +120,143 @@ def sampler_rate(problem, board, num_chains, steps, config, repeats):
     return num_chains * steps / timed(run, jax.random.key(0), problem, board, repeats=repeats, min_time=0.0)
 
 
+def baseline_rows(problem, board, config, quick):
+    """The fair CPU baselines on the benchmark's scene: the NumPy sampler on one chain,
+    and its Numba build with one chain per core (if Numba is installed)."""
+    import os
+
+    from tactile_bb.inference.reference import numba
+
+    steps = 300 if quick else 1500
+    run = reference_chains(0, problem, board, config, steps, 1, backend="numpy")
+    rows = [("sampler_reference_proposals", 1, steps / run.seconds, "proposals/s")]
+    if numba is None:
+        print("sampler_numba_proposals: not run (pip install -e '.[bench]' brings numba)", flush=True)
+        return rows
+    cores = os.cpu_count() or 1
+    steps = 20_000 if quick else 200_000
+    run = reference_chains(0, problem, board, config, steps, cores, backend="numba")
+    rows.append(("sampler_numba_proposals", cores, cores * steps / run.seconds, "proposals/s"))
+    return rows
+
+
 def bench_sampler(chains, quick):
     problem, board = sampler_problem()
-    # The reference first, on an idle machine: straight after a big JAX run, XLA's
-    # worker threads still hold the cores for a while and halve the NumPy rate.
-    rng = np.random.default_rng(0)
-    ref_steps = 100 if quick else 600
-    start = time.perf_counter()
-    reference_sampler(rng, problem.params, board, problem.shapelets, ref_steps)
-    reference = ("sampler_reference_proposals", 1, ref_steps / (time.perf_counter() - start), "proposals/s")
     config = SamplerConfig()
+    # The baselines first, on an idle machine: straight after a big JAX run, XLA's
+    # worker threads still hold the cores for a while and halve the NumPy rate.
+    baselines = baseline_rows(problem, board, config, quick)
     for n in chains:
         # Enough steps that every move type is drawn many times; fewer for big batches.
         steps = 200 if (quick or n >= 1024) else 500
         rate = sampler_rate(problem, board, n, steps, config, repeats=1 if n >= 1024 else 3)
         yield ("sampler_proposals", n, rate, "proposals/s")
-    yield reference
+    yield from baselines
+
+
+def _ess_rows(prefix, batch, log_joint, num_tables, seconds):
+    """ESS per second of the log-joint and of the number of tables, ``[chains, T]``
+    traces, the first half dropped as burn-in, over the run's whole wall time. Over
+    4096 chains, the ESS of the first 4096 scaled by the chain count (the chains are
+    independent). A trace that never changes has no ESS: its row is left out, and
+    said so."""
+    from tactile_bb.inference.diagnostics import ess
+
+    rows = []
+    for name, draws in (("log_joint", log_joint), ("num_tables", num_tables)):
+        draws = np.asarray(draws, float)[:, draws.shape[1] // 2:]
+        scale = 1.0
+        if draws.shape[0] > 4096:  # independent chains: ESS grows with their number
+            scale, draws = draws.shape[0] / 4096, draws[:4096]
+        if np.ptp(draws) == 0:
+            print(f"{prefix}_{name}: not written ({batch} chains: the trace is constant)", flush=True)
+            continue
+        rows.append((f"{prefix}_{name}", batch, scale * ess(draws) / seconds, "ESS/s"))
+    return rows
+
+
+def bench_mixing(quick, chains=None):
+    """Effective samples per second at beta = 1 on the benchmark's scene (started from
+    its board): the JAX sampler at each chain count, the baselines on one chain
+    (NumPy) and one chain per core (Numba). ESS is ArviZ's bulk ESS over chains."""
+    import os
+
+    from tactile_bb.inference.reference import numba
+
+    problem, board = sampler_problem()
+    config = SamplerConfig()
+    steps = 400 if quick else 2000
+    run = reference_chains(0, problem, board, config, steps, 1, backend="numpy")
+    rows = _ess_rows("sampler_ess_per_s_reference", 1, run.log_joint, run.num_tables, run.seconds)
+    if numba is not None:
+        cores = os.cpu_count() or 1
+        run = reference_chains(0, problem, board, config, 20 * steps, 4 * cores, backend="numba")
+        rows += _ess_rows("sampler_ess_per_s_numba", cores, run.log_joint, run.num_tables, run.seconds)
+    gpu = jax.devices()[0].platform != "cpu"
+    for n in chains or ([1, 64, 1024, 8192] + ([65536] if gpu else [])):
+        n_steps = (steps // 2 if n >= 8192 else steps) if n >= 1024 else 5 * steps
+        fn = jax.jit(lambda k, p, b, n=n, t=n_steps: (lambda r: (r.log_joint_trace, r.num_tables_trace))(
+            _anneal(k, p, b, jnp.ones(t), n, config, True)))
+        seconds = timed(fn, jax.random.key(0), problem, board, repeats=1, min_time=0.0)
+        log_joint, num_tables = (np.asarray(x).T for x in fn(jax.random.key(1), problem, board))
+        if n == 1:  # ESS over chains needs a chain axis: one chain is one row
+            log_joint, num_tables = log_joint.reshape(1, -1), num_tables.reshape(1, -1)
+        rows += _ess_rows("sampler_ess_per_s", n, log_joint, num_tables, seconds)
+    return rows
+
+
+def bench_time_to_map(quick):
+    """Wall time until 95 % of the 400 per-pose problems of the paper arena's map have a
+    running MAP (best log-joint over the problem's chains so far) within 0.5 nats of
+    the MAP log-joint of an independent reference run twenty times the map's schedule
+    (other keys, the same chains). Measured along one run of the map's schedule
+    continued at beta = 1 to ten times its length: the first step where 95 % are there,
+    times that run's wall time per step (one scan: every step costs the same);
+    compilation excluded. Also the fraction there at the end of the map's own schedule."""
+    from tactile_bb.inference import domain_around
+    from tactile_bb.inference.sampler import anneal_many_jit
+    from tactile_bb.mapping.per_pose import MappingSettings, simulate_shapelets
+    from tactile_bb.models import Board, Shapelets
+    from tactile_bb.sim.arena import paper_arena, pose_grid
+    from tactile_bb.sim.contacts import noise_preset
+
+    arena, settings = paper_arena(), (MappingSettings.fast() if quick else MappingSettings())
+    params = tbb.ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
+                                   leg_width=arena.leg_width)
+    poses = pose_grid(arena, *settings.grid)
+    xy, theta, mask, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    dtype = jnp.zeros(()).dtype
+    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
+    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
+    empty = Board.empty(settings.max_tables, settings.max_legs, params)
+    schedule, config = settings.schedule(), settings.sampler_config()
+
+    # On a GPU also with eight times the chains: the reference then uses the most.
+    chain_counts = [settings.num_chains] + ([8 * settings.num_chains] if jax.devices()[0].platform != "cpu" else [])
+
+    def run(seed, multiple, trace, num_chains):
+        sched = jnp.concatenate([schedule, jnp.ones((multiple - 1) * schedule.shape[0], schedule.dtype)])
+        keys = jax.random.split(jax.random.key(seed), poses.shape[0])
+        return anneal_many_jit(keys, params, shapelets, domains, empty, sched, num_chains, config, trace)
+
+    reference = np.asarray(run(100, 20, False, max(chain_counts)).states.map_log_joint).max(-1)  # [problems]
+    rows = []
+    for n in chain_counts:
+        seconds = timed(lambda: run(1, 10, True, n).log_joint_trace, repeats=1, min_time=0.0)
+        trace = np.asarray(run(1, 10, True, n).log_joint_trace)  # [problems, T, chains]
+        best = np.maximum.accumulate(trace.max(-1), axis=1)
+        reached = (best >= reference[:, None] - 0.5).mean(0)  # fraction of the problems, per step
+        rows += [(f"time_to_map_reached_at_schedule_end_{n}chains", poses.shape[0],
+                  float(reached[schedule.shape[0] - 1]), "fraction"),
+                 (f"time_to_map_reached_at_10x_{n}chains", poses.shape[0], float(reached[-1]), "fraction")]
+        steps = np.flatnonzero(reached >= 0.95)
+        if steps.size:
+            rows.append((f"time_to_map_s_{n}chains", poses.shape[0], (steps[0] + 1) / trace.shape[1] * seconds, "s"))
+            rows.append((f"time_to_map_steps_{n}chains", poses.shape[0], steps[0] + 1, "steps"))
+        else:
+            print(f"time_to_map_s_{n}chains: not written (only {reached[-1]:.1%} of the problems there after 10x "
+                  "the schedule)", flush=True)
+    return rows
 
 
 def bench_moves(quick, chains=None):
@@ -326,6 +447,8 @@ BENCHES = {
     "sampler": lambda quick, chains=None: bench_sampler(chains or ([1, 64, 1024] if quick else [1, 64, 1024, 8192]
                                            + ([65536] if jax.devices()[0].platform != "cpu" else [])), quick),
     "moves": bench_moves,
+    "mixing": bench_mixing,
+    "time_to_map": bench_time_to_map,
     "map": bench_map,
     "compile": bench_compile,
     "fused_map": bench_fused_map,
@@ -341,6 +464,32 @@ def versions():
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             pass
+    return out
+
+
+def baseline_ratios(by) -> list[str]:
+    """The JAX sampler against both fair baselines, in proposals/s and in ESS/s (the best
+    JAX chain count of each measure), for rows of one device and date."""
+    out = []
+    ref = by.get(("sampler_reference_proposals", 1))
+    numba_rows = {b: v for (n, b), v in by.items() if n == "sampler_numba_proposals"}
+    jax_rates = {b: v for (n, b), v in by.items() if n == "sampler_proposals"}
+    if jax_rates:
+        best_n = max(jax_rates, key=jax_rates.get)
+        if ref:
+            out.append(f"sampler at {best_n} chains / NumPy baseline (1 chain): {jax_rates[best_n] / ref:.0f}x")
+        for cores, rate in numba_rows.items():
+            out.append(f"sampler at {best_n} chains / Numba baseline ({cores} chains on {cores} cores): "
+                       f"{jax_rates[best_n] / rate:.1f}x")
+    for quantity in ("log_joint", "num_tables"):
+        jax_ess = {b: v for (n, b), v in by.items() if n == f"sampler_ess_per_s_{quantity}"}
+        if not jax_ess:
+            continue
+        best_n = max(jax_ess, key=jax_ess.get)
+        for base, label in (("reference", "NumPy baseline"), ("numba", "Numba baseline")):
+            for b, v in ((b, v) for (n, b), v in by.items() if n == f"sampler_ess_per_s_{base}_{quantity}"):
+                out.append(f"ESS/s of the {quantity.replace('_', ' ')} at {best_n} chains / {label} ({b} "
+                           f"{'core' if b == 1 else 'cores'}): {jax_ess[best_n] / v:.1f}x")
     return out
 
 
@@ -361,14 +510,12 @@ def write_results(new_rows, device):
         for r in dev_rows:
             lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} | {r['date']} |")
         by = {(r["name"], r["batch"]): r["value"] for r in dev_rows}
+        same_run = {(r["name"], r["batch"]): r["value"] for r in dev_rows if r["date"] == newest["date"]}
         ratios = []
         for n in (1, 64, 1024, 8192):
             if ("logdensity_local", n) in by and ("logdensity_full", n) in by:
                 ratios.append(f"local / full log-density at batch {n}: {by[('logdensity_local', n)] / by[('logdensity_full', n)]:.1f}x")
-        ref = by.get(("sampler_reference_proposals", 1))
-        for n in (1, 1024, 8192):
-            if ref and ("sampler_proposals", n) in by:
-                ratios.append(f"sampler at {n} chains / NumPy reference: {by[('sampler_proposals', n)] / ref:.0f}x")
+        ratios += baseline_ratios(same_run)
         moves = [by.get(("fused_move_cost", n)) for n in (100, 1000, 10000)]
         if all(moves):
             ratios.append(f"fused move cost at 10 000 / 100 shapelets: {moves[2] / moves[0]:.2f}x "
@@ -396,7 +543,8 @@ def main(argv=None):
     vers = versions()
     rows = []
     for name in args.only or [b for b in BENCHES if b != "moves"]:  # the per-move rows on request
-        run_bench = BENCHES[name](args.quick, args.chains) if name in ("sampler", "moves") else BENCHES[name](args.quick)
+        run_bench = (BENCHES[name](args.quick, args.chains) if name in ("sampler", "moves", "mixing")
+                     else BENCHES[name](args.quick))
         for bench, batch, value, unit in run_bench:
             row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
             rows.append(row)

@@ -61,6 +61,29 @@ def structure_code(board) -> jnp.ndarray:
     return code
 
 
+def structure_codes_from_counts(tables, legs, orphans) -> np.ndarray:
+    """``structure_code`` from per-step counts (NumPy arrays of one shape)."""
+    code = np.full(np.shape(tables), -1, np.int32)
+    for i, (t, n, o) in enumerate(STRUCTURES):
+        code = np.where((tables == t) & (legs == n) & (orphans == o), i, code)
+    return code
+
+
+def z_scores(codes, exact, exact_se):
+    """Per structure of ``codes`` ``[chains, steps]``: frequency, MCSE (ArviZ's ESS over
+    chains), and z against the exact answer."""
+    from tactile_bb.inference.diagnostics import ess
+
+    assert np.all(codes >= 0), "a chain visited a structure outside the six of this scene"
+    rows = []
+    for i in range(len(STRUCTURES)):
+        indicator = (codes == i).astype(float)
+        freq = indicator.mean()
+        mcse = math.sqrt(freq * (1 - freq) / ess(indicator)) if 0 < freq < 1 else 0.0
+        rows.append((freq, mcse, (freq - exact[i]) / math.hypot(mcse, exact_se[i])))
+    return rows
+
+
 # ------------------------------------------------------------------ proposals (NumPy)
 def _wrap(x, period):
     return (x + period / 2) % period - period / 2

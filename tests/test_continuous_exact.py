@@ -18,10 +18,9 @@ from scipy import stats
 
 import tactile_bb as tbb
 from tactile_bb.inference import SamplerConfig, blackboard_step, init_states
-from tactile_bb.inference.diagnostics import ess
 from tactile_bb.models import LEG_HEADING_PERIOD, TABLE_HEADING_PERIOD
 
-from continuous_problem import STRUCTURE_NAMES, STRUCTURES, ExactStructure, make_problem, structure_code
+from continuous_problem import STRUCTURE_NAMES, STRUCTURES, ExactStructure, make_problem, structure_code, z_scores
 
 BETAS = (1.0, 0.4)
 FAMILY_FALSE_FAILURE = 1e-3
@@ -47,18 +46,6 @@ def _structure_traces(problem, config, beta, num_chains, num_steps, seed):
     return np.asarray(run(jax.random.key(seed), beta)).T
 
 
-def _z_scores(codes, exact, exact_se):
-    """Per structure: frequency, MCSE, z against the exact answer."""
-    assert np.all(codes >= 0), "a chain visited a structure outside the six of this scene"
-    rows = []
-    for i in range(len(STRUCTURES)):
-        indicator = (codes == i).astype(float)
-        freq = indicator.mean()
-        mcse = math.sqrt(freq * (1 - freq) / ess(indicator)) if 0 < freq < 1 else 0.0
-        rows.append((freq, mcse, (freq - exact[i]) / math.hypot(mcse, exact_se[i])))
-    return rows
-
-
 def _check(num_chains, num_steps, burn_in, num_importance, seed):
     problem = make_problem()
     config = SamplerConfig()
@@ -67,7 +54,7 @@ def _check(num_chains, num_steps, burn_in, num_importance, seed):
     failures = []
     for b, beta in enumerate(BETAS):
         codes = _structure_traces(problem, config, beta, num_chains, num_steps, seed + b)[:, burn_in:]
-        for name, (freq, mcse, z), want, want_se in zip(STRUCTURE_NAMES, _z_scores(codes, p[b], se[b]), p[b], se[b]):
+        for name, (freq, mcse, z), want, want_se in zip(STRUCTURE_NAMES, z_scores(codes, p[b], se[b]), p[b], se[b]):
             print(f"beta={beta} {name:24s} sampler {freq:.4f} +- {mcse:.4f}  exact {want:.4f} +- {want_se:.4f}  z {z:+.2f}")
             if abs(z) > Z:
                 failures.append((beta, name, round(z, 2)))
@@ -80,7 +67,7 @@ def test_structure_frequencies_match_the_continuous_answer():
     # The comparison has power: the paper's Gibbs rule, which ignores proposal
     # densities, is far from the same answer at beta = 1.
     paper = _structure_traces(problem, SamplerConfig(acceptance="paper"), 1.0, 1000, 4000, 10)[:, 1000:]
-    worst = max(abs(z) for _, _, z in _z_scores(paper, p[0], se[0]))
+    worst = max(abs(z) for _, _, z in z_scores(paper, p[0], se[0]))
     assert worst > 3 * Z, worst
 
 

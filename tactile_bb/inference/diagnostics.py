@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 
@@ -20,7 +22,10 @@ def ess(draws) -> float:
     draws = np.asarray(draws, dtype=float)
     if draws.ndim != 2:
         raise ValueError(f"draws must have shape [chains, steps], got {draws.shape}")
-    return float(az.ess(az.convert_to_dataset({"x": draws}))["x"].item())
+    with warnings.catch_warnings():
+        # ArviZ guesses the axes were swapped when chains outnumber draws; here they are given.
+        warnings.filterwarnings("ignore", "More chains", UserWarning)
+        return float(az.ess(az.convert_to_dataset({"x": draws}))["x"].item())
 
 
 def rhat(draws) -> float:
