@@ -221,3 +221,21 @@ def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     after = float(log_joint(params, polished, shapelets))
     assert np.isfinite(after) and after > before + 1.0
     assert np.abs(np.asarray(polished.table_pose[0]) - start).max() > 1e-3
+
+
+def test_stages_split_out_the_compile_time():
+    """``stage_compile_s``: a stage that compiles a new function records JAX's compile
+    time, one that reuses it records none."""
+    import jax
+    import jax.numpy as jnp
+
+    from tactile_bb.mapping.stages import Stages
+
+    first, second = jnp.arange(257.0), jnp.arange(257.0) + 1.0  # eager ops compile too: before the stages
+    fn = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) ** 2))
+    stages = Stages("test", 2, progress=False)
+    stages.end("first", fn(first))
+    stages.end("second", fn(second))
+    stages.close()
+    assert 0 < stages.compile_seconds["first"] <= stages.seconds["first"]
+    assert stages.compile_seconds["second"] == 0.0

@@ -46,7 +46,7 @@ _MAP_ON_DEVICES = """
     boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in scenes])
     shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in scenes])
     log_joint = tbb.evaluate_log_joint(tbb.ModelParams.paper(), boards, shapelets)
-    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s")}
+    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
     print(json.dumps(dict(devices=len(jax.devices()), tables=result.tables.tolist(), raw=result.raw_tables.tolist(),
                           active=result.tables_active.tolist(), metrics=metrics, log_joint=np.asarray(log_joint).tolist())))
 """

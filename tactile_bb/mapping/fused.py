@@ -280,6 +280,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     stages.begin("scoring")
     result.metrics = score_fused(result)
     result.metrics["stage_s"] = stages.seconds  # the scoring stage's time joins it below
+    result.metrics["stage_compile_s"] = stages.compile_seconds
     stages.end("scoring")
     stages.close()
     return result

@@ -212,6 +212,7 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     out.metrics = score_mapping(out, params)
     stages.end("scoring")
     out.metrics["stage_s"] = stages.seconds
+    out.metrics["stage_compile_s"] = stages.compile_seconds
     out.metrics["sensor"] = "geometric" if sensor is None else dict(kind="physics", **sensor.summary())
     stages.close()
     return out

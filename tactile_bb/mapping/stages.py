@@ -1,11 +1,17 @@
-"""Stages of a mapping run: seconds per stage (``metrics.json``'s ``stage_s``) and a
-progress bar over them."""
+"""Stages of a mapping run: seconds per stage (``metrics.json``'s ``stage_s``), the part
+of them JAX spent compiling (``stage_compile_s``) and a progress bar over them."""
 
 from __future__ import annotations
 
 import time
 
 import jax
+import jax.monitoring
+
+# JAX's own timings of a compilation: tracing to a jaxpr, lowering it to StableHLO,
+# and XLA's compile (a persistent-cache hit records none of the last).
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
 
 
 class Stages:
@@ -18,6 +24,13 @@ class Stages:
         self.bar = tqdm(total=total, desc=desc, disable=not progress, bar_format="{desc}: {n}/{total} {postfix} [{elapsed}]")
         self.start = self.mark = time.perf_counter()
         self.seconds: dict[str, float] = {}
+        self.compile_seconds: dict[str, float] = {}
+        self._compiling = 0.0
+        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+
+    def _on_duration(self, event: str, duration: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            self._compiling += duration
 
     def begin(self, label: str) -> None:
         self.bar.set_postfix_str(label)
@@ -26,11 +39,13 @@ class Stages:
         jax.block_until_ready(arrays)
         now = time.perf_counter()
         self.seconds[name] = now - self.mark
-        self.mark = now
+        self.compile_seconds[name] = self._compiling
+        self.mark, self._compiling = now, 0.0
         self.bar.update()
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.start
 
     def close(self) -> None:
+        jax.monitoring.unregister_event_duration_listener(self._on_duration)
         self.bar.close()
