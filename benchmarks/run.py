@@ -272,19 +272,63 @@ def bench_moves(quick, chains=None):
         yield (f"sampler_move_{move}", n, sampler_rate(problem, board, n, steps, config, repeats=3), "proposals/s")
 
 
-def bench_map(quick):
-    from tactile_bb.mapping import MappingSettings, run_mapping
-    from tactile_bb.sim.arena import paper_arena
+_FIRST_AND_SECOND = """
+import sys, time
+from tactile_bb.compilation import use_compilation_cache
+from tactile_bb.parallel import use_cpu_cores
+use_cpu_cores(warn=False)
+use_compilation_cache()
+from tactile_bb.sim.arena import paper_arena
+if sys.argv[1] == "paper":
+    from tactile_bb.mapping import MappingSettings as Settings, run_mapping as run
+else:
+    import dataclasses
+    from tactile_bb.mapping.fused import FusedSettings as Settings, run_fused_mapping as run
+settings = Settings.fast() if sys.argv[2] == "quick" else Settings()
+if sys.argv[1] == "fused":  # one round: the default's later rounds reuse its programs
+    settings = dataclasses.replace(settings, max_rounds=1)
+times = []
+for seed in (0, 1):
+    start = time.perf_counter()
+    run(paper_arena(), "realistic", seed, settings)
+    times.append(time.perf_counter() - start)
+print(*times)
+"""
 
-    arena = paper_arena()
-    settings = MappingSettings.fast() if quick else MappingSettings()
-    start = time.perf_counter()
-    run_mapping(arena, "realistic", seed=0, settings=settings)
-    first = time.perf_counter() - start
-    start = time.perf_counter()
-    run_mapping(arena, "realistic", seed=1, settings=settings)
-    second = time.perf_counter() - start
-    return [("map_400_poses", 400, second, "s"), ("map_400_poses_compile", 400, max(first - second, 0.0), "s")]
+
+def first_and_second(mode: str, quick: bool, cache_dir) -> tuple[float, float]:
+    """Wall times of a first and a second map (seeds 0, 1) in a fresh process whose
+    persistent compilation cache is ``cache_dir`` (as the command line runs them)."""
+    import os
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
+    out = subprocess.run([sys.executable, "-c", _FIRST_AND_SECOND, mode, "quick" if quick else "full"], env=env,
+                         capture_output=True, text=True, check=False)
+    if out.returncode:
+        raise RuntimeError(out.stderr[-2000:])
+    first, second = (float(x) for x in out.stdout.split()[-2:])
+    return first, second
+
+
+def compile_rows(name: str, mode: str, quick: bool):
+    """``{name}`` (a second run), ``{name}_compile`` (a first run's extra time, a cold
+    compilation cache) and ``{name}_compile_cached`` (the same in a new process that
+    finds the first's cache), each process started as the command line starts."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
+        cold_first, cold_second = first_and_second(mode, quick, cache)
+        warm_first, warm_second = first_and_second(mode, quick, cache)
+    return [(name, 400, cold_second, "s"), (f"{name}_compile", 400, max(cold_first - cold_second, 0.0), "s"),
+            (f"{name}_compile_cached", 400, max(warm_first - warm_second, 0.0), "s")]
+
+
+def bench_map(quick):
+    """The paper's 400-pose map: a second run, a first run's compilation with a cold
+    cache and with a warm one (fresh processes, as ``tactile-bb map`` runs)."""
+    return compile_rows("map_400_poses", "paper", quick)
 
 
 def bench_compile(quick):
@@ -331,26 +375,20 @@ def bench_compile(quick):
 
 
 def bench_fused_map(quick):
-    """The fused map of the paper arena, 400 poses: a second run (seed 1) and the first
-    run's extra time, its compilation."""
+    """The fused map of the paper arena, 400 poses: the default run (seed 1, after a
+    first that compiled), then one round's second run and a first run's compilation
+    with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs)."""
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.sim.arena import paper_arena
 
     settings = FusedSettings.fast() if quick else FusedSettings()
-    one_round = dataclasses.replace(settings, max_rounds=1)
-    # The first run (one round) compiles; the rounds of the default run reuse it.
-    start = time.perf_counter()
-    run_fused_mapping(paper_arena(), "realistic", 0, one_round)
-    first = time.perf_counter() - start
-    start = time.perf_counter()
-    run_fused_mapping(paper_arena(), "realistic", 1, one_round)
-    second = time.perf_counter() - start
+    run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(settings, max_rounds=1))
     start = time.perf_counter()
     rounds = run_fused_mapping(paper_arena(), "realistic", 1, settings).diagnostics["rounds"]
     default = time.perf_counter() - start
-    return [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, rounds, "rounds"),
-            ("map_fused_400_poses_one_round", 400, second, "s"),
-            ("map_fused_400_poses_compile", 400, max(first - second, 0.0), "s")]
+    return [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, rounds, "rounds")] + [
+        (name.replace("map_fused_400_poses", "map_fused_400_poses_one_round") if name == "map_fused_400_poses" else name,
+         batch, value, unit) for name, batch, value, unit in compile_rows("map_fused_400_poses", "fused", quick)]
 
 
 def bench_fused_moves(quick):

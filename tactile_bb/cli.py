@@ -201,7 +201,10 @@ def cmd_sensing_report(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tactile-bb", description="Bayesian blackboard mapping from whisker touch")
+    parser = argparse.ArgumentParser(
+        prog="tactile-bb", description="Bayesian blackboard mapping from whisker touch",
+        epilog="Compiled programs are cached in ~/.cache/tactile_bb/jax (or $XDG_CACHE_HOME), so only a first run "
+               "compiles: TACTILE_BB_CACHE_DIR=<folder> moves the cache, TACTILE_BB_CACHE_DIR=off turns it off.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("map", help="map an arena from 400 poses: the fused map and the paper's per-pose experiment")
@@ -260,10 +263,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from tactile_bb.compilation import use_compilation_cache
     from tactile_bb.parallel import use_cpu_cores
 
     args = build_parser().parse_args(argv)
     use_cpu_cores(warn=False)  # batches spread over every CPU core (no effect on a GPU or once JAX started)
+    use_compilation_cache()  # later runs load what a first run compiled
     try:
         return args.fn(args)
     except ValueError as e:  # a bad argument or input, named in the message

@@ -96,6 +96,24 @@ def test_local_deltas_match_the_full_log_joint():
     assert checked == 12
 
 
+def test_a_wall_pieces_overlap_is_counted_alike_by_the_move_and_the_full_joint():
+    # Piece B lies within the stretch of piece A, measured in A's frame, but A lies
+    # outside B's. A born beside B: the overlap must count in both frames or in
+    # neither, or the birth's delta and the full log-joint's pair count disagree by
+    # log(eps_o) (they once did, by 2.30).
+    model, data = _scene()
+    arena = ArenaBoard.empty(2, 8, 8, PARAMS)
+    a, b = np.array([1.0, 0.0, math.pi / 2]), np.array([0.45, 0.3, math.pi / 2 + 0.7])
+    arena = ArenaBoard(arena.board, arena.wall_pose.at[0].set(jnp.asarray(b)), arena.wall_active.at[0].set(True))
+    after = ArenaBoard(arena.board, arena.wall_pose.at[1].set(jnp.asarray(a)), arena.wall_active.at[1].set(True))
+    sums = shapelet_cause_sums(model, arena, data.shapelets)
+    delta, _, covered, _ = jax.jit(lambda: delta_wall_local(model, data, arena, sums, 1, jnp.asarray(a), jnp.asarray(True),
+                                                            9.0))()
+    full = jax.jit(lambda x: arena_log_joint(model, x, data))
+    assert bool(covered)
+    np.testing.assert_allclose(float(delta), float(full(after) - full(arena)), atol=1e-9)
+
+
 @pytest.fixture(scope="module")
 def scene_runs():
     """The scene sampled twice with one compiled run: unswept, and with the leg's
@@ -118,13 +136,16 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
     # Rows r * C + c of the ordered states hold rung r of ladder c: the final record's
     # per-rung log-joints (taken through the swap labels inside the run) come back in
     # that order, and a continuation from them reuses the compiled run and adds up.
+    permuted = 0
+    for run in scene_runs.values():
+        R, C = run.state_of_rung.shape
+        ordered = F.rung_ordered_states(run)
+        np.testing.assert_allclose(np.asarray(ordered.log_joint).reshape(R, C), np.asarray(run.samples.log_joint[-1]),
+                                   atol=1e-6)
+        permuted += not np.array_equal(np.asarray(run.state_of_rung), np.broadcast_to(np.arange(R)[:, None], (R, C)))
+    assert permuted, "the swaps left every state at its first rung in both runs: the check would not see a wrong order"
     run = scene_runs["unswept"]
-    R, C = run.state_of_rung.shape
     ordered = F.rung_ordered_states(run)
-    np.testing.assert_allclose(np.asarray(ordered.log_joint).reshape(R, C), np.asarray(run.samples.log_joint[-1]),
-                               atol=1e-6)
-    assert not np.array_equal(np.asarray(run.state_of_rung), np.broadcast_to(np.arange(R)[:, None], (R, C))), \
-        "the swaps left every state at its first rung: the check above would not see a wrong order"
     model, data = _scene()
     settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
     more = F.run_fused(jax.random.key(2), F.FusedProblem(model, data), ordered, geometric_ladder(R, 0.5), 60, 20,
@@ -159,11 +180,15 @@ def _walls_near(run, point, radius=0.8):
 
 def test_a_wall_contact_is_explained_by_a_wall_not_a_table(scene_runs):
     # Sixteen reports along 4.5 dm of wall: the chains hold wall pieces there and almost
-    # never a table (legs and wall pieces remain rival explanations of short stretches).
+    # never a table with a leg on them (orphan legs and wall pieces remain rival
+    # explanations of short stretches; a table may stand on the lone leg at (5, 5)).
     run = scene_runs["unswept"]
-    s = jax.tree.map(np.asarray, run.samples)
-    tables = s.table_active[s.table_active.shape[0] // 2:].any(-1).mean()
-    assert tables < 0.1
+    s = jax.tree.map(lambda x: np.asarray(x)[np.asarray(x).shape[0] // 2:], run.samples)
+    wall_reports = np.stack([np.linspace(-1.5, 3.0, 16), np.zeros(16)], -1)
+    on_wall = np.linalg.norm(s.leg_pose[..., None, :2] - wall_reports, axis=-1).min(-1) < 0.5  # [N, C, M]
+    parent = np.clip(s.leg_parent, 0, None)
+    child = s.leg_active & (s.leg_parent >= 0) & np.take_along_axis(s.table_active, parent, -1)
+    assert (child & on_wall).any(-1).mean() < 0.1
     assert _walls_near(run, (0.75, 0.0), 2.5).all()
 
 

@@ -281,7 +281,7 @@ def test_table_proposal_corner_hits_match_the_geometry(table_size):
 def test_adoption_takes_orphans_near_a_corner_at_their_nearest_corner():
     # Rule A, computed in the table's frame by quadrant, against per-corner distances.
     from tactile_bb.geometry import rect_corners
-    from tactile_bb.inference.blackboard import adoption
+    from tactile_bb.inference.moves import adoption
     from tactile_bb.models.synthetic import random_scene
 
     rng = np.random.default_rng(3)

@@ -1,14 +1,13 @@
-"""Blackboard moves over a fixed-capacity board, as pure kernels.
+"""The blackboard sampler's state, support and move evaluation over a fixed-capacity
+board.
 
-Each kernel is valid alone: a self-reverse move (random walks, re-parenting) or one
-involutive pair of mutually reverse moves (birth/death of orphan legs, of child legs,
-of tables with the legs they adopt) that draws a direction bit, which selects the
-inputs of one proposal computation (a ``cond`` on a per-chain bit would run both sides
-under ``vmap``), and pays one local delta. Kernels follow
-``kernel(key, state, problem, beta, config) -> (state, MoveInfo)`` for one chain;
-each is ``apply_verdict`` after a proposer that returns the move's ``Verdict`` (the
-rows it writes). The driver vmaps the proposers over chains, applies their verdicts
-outside its ``lax.switch`` and scans over steps.
+A move is a draw (``tactile_bb.inference.moves``: which slot changes and to what,
+with its proposal ratio, as a ``Draft``) followed by the evaluation of its kind,
+``evaluate_leg`` or ``evaluate_table``: the log-joint change from the cached cause
+sums, the support check and the acceptance, giving a ``Verdict`` (the rows it
+writes) that ``apply_verdict`` writes into the chain. The driver switches over the
+draws, then over the two evaluations, so each evaluation is compiled once however
+many moves share it.
 
 Acceptance rules:
   ``"rjmcmc"``  Metropolis-Hastings / reversible jump with every proposal density:
@@ -19,10 +18,9 @@ Acceptance rules:
                 sigma(beta * (logP_new - logP_old)) of the Markov-blanket conditional,
                 ignoring proposal densities (exact only for the symmetric moves).
 
-The arena's sampler (``tactile_bb.inference.fused``) shares the proposers that read
-no shapelet: ``leg_move`` replaces the leg move's evaluation by the arena's local one,
-``extra_delta`` adds the arena's wall factors to a table move; both default to this
-module's own board.
+The arena's sampler (``tactile_bb.inference.fused``) shares the draws that read no
+shapelet; it evaluates leg drafts by its local delta and table drafts by
+``evaluate_table`` with its wall factors as ``extra_delta``.
 
 Both rules move on the model's quotient of pose space (``tactile_bb.models.board``):
 every proposal returns canonical headings and, for ``"rjmcmc"``, its density on the
@@ -39,13 +37,12 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int
 
 from tactile_bb.geometry import rect_corners
 from tactile_bb.inference import proposals as Q
 from tactile_bb.models import (
-    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, relabel_corner,
-    shapelet_cause_sums, table_row,
+    Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, shapelet_cause_sums, table_row,
 )
 from tactile_bb.models.logjoint import leg_shapelet_log_terms
 from tactile_bb.params import ModelParams
@@ -300,31 +297,70 @@ def leg_move_support(config: "SamplerConfig", board: Board, leg_linked, j, new_r
     return links, ok
 
 
-def _leg_move(key, state, problem, beta, config, j, new_row: LegRow, log_ratio_q, valid, move, overflow=False):
-    valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
+class Draft(eqx.Module):
+    """A proposed change, drawn but not yet weighed: the slot it writes (a leg's, a
+    table's or, on the arena's board, a wall piece's), the new leg or table row, the
+    leg-parent columns after it (table moves), its log proposal ratio and whether it
+    is possible. One type for every move, so that the driver's ``lax.switch`` over the
+    draws returns one pytree and each kind of evaluation is compiled once (a move's
+    evaluation, its log-joint change and support, is most of its program)."""
+
+    slot: Int[Array, ""]
+    leg: LegRow
+    table: TableRow
+    leg_parent: Int[Array, " M"]
+    leg_corner: Int[Array, " M"]
+    log_ratio_q: Float[Array, ""]
+    valid: Bool[Array, ""]
+    move: Int[Array, ""]
+    overflow: Bool[Array, ""]
+
+
+def leg_draft(board: Board, j, new_row: LegRow, log_ratio_q, valid, move: int, overflow=False) -> Draft:
+    """Leg slot ``j`` becomes ``new_row`` (the table fields unused)."""
+    return Draft(jnp.asarray(j, jnp.int32), new_row, table_row(board, 0), board.leg_parent, board.leg_corner,
+                 jnp.asarray(log_ratio_q, board.leg_pose.dtype), jnp.asarray(valid), jnp.int32(move),
+                 jnp.asarray(overflow))
+
+
+def table_draft(board: Board, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move: int,
+                overflow=False) -> Draft:
+    """Table slot ``k`` becomes ``new_row``, the legs' parents ``parent`` and corners
+    ``corner`` (the leg fields unused)."""
+    return Draft(jnp.asarray(k, jnp.int32), leg_row(board, 0), new_row, parent, corner,
+                 jnp.asarray(log_ratio_q, board.table_pose.dtype), jnp.asarray(valid), jnp.int32(move),
+                 jnp.asarray(overflow))
+
+
+def evaluate_leg(key, state: ChainState, problem: Problem, beta, config: SamplerConfig, draft: Draft):
+    """A leg draft's verdict: its log-joint change from the cached cause sums, the
+    support check and the acceptance."""
+    j, new_row = draft.slot, draft.leg
+    valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta, sums = delta_leg(problem.params, state.board, problem.shapelets, state.cause_sums, j, new_row)
     board = state.board
     links, supported = leg_move_support(config, board, state.leg_linked, j, new_row, leg_links(problem, config, new_row))
     valid = valid & supported
-    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
+    accept = _accept(key, draft.log_ratio_q, delta, beta, valid, config)
     verdict = Verdict(
         jnp.where(accept, j, board.max_legs), new_row, jnp.int32(board.max_tables), table_row(board, 0),
         board.leg_parent, board.leg_corner, jnp.where(accept, sums, state.cause_sums),
         jnp.where(accept, links, state.leg_linked), state.log_joint + jnp.where(accept, delta, 0.0))
-    return verdict, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    return verdict, MoveInfo(draft.move, accept, valid, draft.overflow)
 
 
-def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent, corner, log_ratio_q, valid, move,
-                overflow=False, extra_delta=None):
-    """A table move's verdict; ``extra_delta(state, problem, k, new_row)`` adds factors
+def evaluate_table(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, draft: Draft,
+                   extra_delta=None):
+    """A table draft's verdict; ``extra_delta(state, problem, k, new_row)`` adds factors
     of a larger board (the arena's walls) to the change."""
-    valid = valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
+    k, new_row, parent, corner = draft.slot, draft.table, draft.leg_parent, draft.leg_corner
+    valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
     if extra_delta is not None:
         delta = delta + extra_delta(state, problem, k, new_row)
     board = state.board
     if config.support == "linked":
-        # As in `_leg_move`, the board after the move is selects over the columns it changes.
+        # As in `evaluate_leg`, the board after the move is selects over the columns it changes.
         new_board = eqx.tree_at(lambda b: (b.table_active, b.leg_parent), board,
                                 (jnp.where(jnp.arange(board.max_tables) == k, new_row.active, board.table_active), parent))
         # Only legs of slot k (before or after) can change placement: `_leg_placed`
@@ -335,12 +371,12 @@ def _table_move(key, state, problem, beta, config, k, new_row: TableRow, parent,
                 < config.adopt_radius**2)
         placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
         valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
-    accept = _accept(key, log_ratio_q, delta, beta, valid, config)
+    accept = _accept(key, draft.log_ratio_q, delta, beta, valid, config)
     verdict = Verdict(
         jnp.int32(board.max_legs), leg_row(board, 0), jnp.where(accept, k, board.max_tables), new_row,
         jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner),
         state.cause_sums, state.leg_linked, state.log_joint + jnp.where(accept, delta, 0.0))
-    return verdict, MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    return verdict, MoveInfo(draft.move, accept, valid, draft.overflow)
 
 
 def _first_free(active):
@@ -354,180 +390,6 @@ def _orphans(board: Board):
 def _new_leg(params, pose, parent, corner, active=True):
     return LegRow(pose, jnp.asarray(params.leg_width, pose.dtype), jnp.zeros((), pose.dtype),
                   jnp.asarray(parent, jnp.int32), jnp.asarray(corner, jnp.int32), jnp.asarray(active))
-
-
-# ------------------------------------------------------------------ kernels
-def propose_leg_birth_death(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
-    """Birth of an orphan leg from a shapelet, Q(pa(S)), paired with an orphan's death
-    (the direction selects the inputs of one computation: see the module docstring)."""
-    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
-    board, params, sh = state.board, problem.params, problem.shapelets
-    orphans = _orphans(board)
-    birth = jax.random.bernoulli(k_dir)
-    free, full = _first_free(board.leg_active)
-    victim, count = Q.choose(k_pick, orphans)  # count: the orphans, before a birth or a death
-    born = Q.sample_orphan_leg(k_pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
-    pose = jnp.where(birth, born, board.leg_pose[victim])
-    log_q = Q.log_q_orphan_leg(pose, sh, params.leg_width, config.scales, problem.domain, problem.leg_candidates)
-    ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
-    valid = jnp.where(birth, ~full, count > 0)
-    return _leg_move(k_acc, state, problem, beta, config, jnp.where(birth, free, victim),
-                     _new_leg(params, pose, -1, -1, birth), ratio, valid, 0, overflow=birth & full)
-
-
-def propose_child_birth_death(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, leg_move=None):
-    """A table proposes a leg at one of its corners, Q(ch(T) | T), paired with the death
-    of a leg that has a parent."""
-    k_dir, k_table, k_corner, k_pose, k_pick, k_acc = jax.random.split(key, 6)
-    board, params = state.board, problem.params
-    discrete = problem.leg_candidates is not None
-    parented = board.leg_active & ~_orphans(board)
-    n_tables = jnp.sum(board.table_active)
-    log_pick = -jnp.log(jnp.maximum(n_tables, 1.0)) - jnp.log(4.0)  # a table, then a corner
-    birth = jax.random.bernoulli(k_dir)  # selects inputs, as in every birth/death pair
-    free, full = _first_free(board.leg_active)
-    born_parent, _ = Q.choose(k_table, board.table_active)
-    born_corner = jax.random.randint(k_corner, (), 0, 4)
-    victim, count = Q.choose(k_pick, parented)  # count: the parented legs, before either side
-    parent = jnp.where(birth, born_parent, board.leg_parent[victim])
-    corner = jnp.where(birth, born_corner, board.leg_corner[victim])
-    mean = Q.child_leg_mean(board.table_pose[jnp.clip(parent, 0)], board.table_size[jnp.clip(parent, 0)],
-                            jnp.clip(corner, 0, 3))
-    pose = jnp.where(birth, Q.sample_child_leg(k_pose, mean, config.scales, discrete, config.adopt_radius),
-                     board.leg_pose[victim])
-    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete, config.adopt_radius)
-    ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_pick - log_q, log_pick + log_q + jnp.log(jnp.maximum(count, 1.0)))
-    valid = jnp.where(birth, (n_tables > 0) & ~full, count > 0)
-    return (leg_move or _leg_move)(k_acc, state, problem, beta, config, jnp.where(birth, free, victim),
-                     _new_leg(params, pose, parent, corner, birth), ratio, valid, 1, overflow=birth & full & (n_tables > 0))
-
-
-def adoption(board: Board, table_pose, table_size, k, orphans, radius):
-    """Deterministic rule A(T): every orphan leg within ``radius`` of a corner of the
-    table joins it at its nearest corner. Returns the new (parent, corner) arrays."""
-    # A rectangle's corner nearest a point is the one in the point's quadrant of the
-    # table frame (ties to the lower index, as an argmin over the corners would), so
-    # no [M, 4] distances are formed.
-    c, s = jnp.cos(table_pose[2]), jnp.sin(table_pose[2])
-    dx, dy = board.leg_pose[:, 0] - table_pose[0], board.leg_pose[:, 1] - table_pose[1]
-    local_x, local_y = c * dx + s * dy, c * dy - s * dx
-    dist2 = (jnp.abs(local_x) - table_size[0] / 2) ** 2 + (jnp.abs(local_y) - table_size[1] / 2) ** 2
-    nearest = jnp.where(local_y >= 0, jnp.where(local_x >= 0, 0, 1), jnp.where(local_x >= 0, 3, 2)).astype(jnp.int32)
-    adopt = orphans & (dist2 < radius**2)
-    return jnp.where(adopt, k, board.leg_parent), jnp.where(adopt, nearest, board.leg_corner), adopt
-
-
-def propose_table_birth_death(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, extra_delta=None):
-    """An orphan leg proposes a table with itself at a corner, Q(pa(L) | L); the new
-    table adopts nearby orphans by rule A. Paired with a table's death, which orphans
-    its legs (and is impossible unless A would re-adopt exactly them)."""
-    # Birth and death share one pass over the orphan pairs: under vmap a per-chain
-    # `cond` runs both sides, and the pair weights are most of this move's cost. The
-    # direction only selects the inputs (which orphans, which pose, which slot).
-    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
-    board, params = state.board, problem.params
-    size = params.table_size.astype(board.table_pose.dtype)
-    orphans = _orphans(board)
-    n_tables = jnp.sum(board.table_active)
-    birth = jax.random.bernoulli(k_dir)
-    free, full = _first_free(board.table_active)
-    victim, count = Q.choose(k_pick, board.table_active)
-    # A death orphans the victim's children; the board before a birth is the board
-    # after the death, so both sides weigh the same orphans by the same rule.
-    children = ~birth & board.leg_active & (board.leg_parent == victim)
-    before_parent = jnp.where(children, -1, board.leg_parent)
-    before_corner = jnp.where(children, -1, board.leg_corner)
-    before_orphans = orphans | children
-    before = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board, (before_parent, before_corner))
-    components = Q.table_components(before, before_orphans, size, config.scales)
-    born = Q.sample_table(k_pose, before, components, size, config.scales, problem.domain, problem.table_candidates)
-    slot = jnp.where(birth, free, victim)
-    pose = jnp.where(birth, born, board.table_pose[victim])
-    log_q = Q.log_q_table(pose, before, components, size, config.scales, problem.domain, problem.table_candidates)
-    # Rule A from the board without the table: a birth's adoption, or the check that a
-    # death is reversible (A takes exactly the victim's children back).
-    parent, corner, _ = adoption(before, pose, size, slot, before_orphans, config.adopt_radius)
-    # The reverse of a death is a birth, which makes tables of the model's size only.
-    reversible = (jnp.all((parent == board.leg_parent) & jnp.where(children, corner == board.leg_corner, True))
-                  & jnp.all(board.table_size[victim] == size))
-    ratio = jnp.where(birth, -jnp.log(n_tables + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
-    valid = jnp.where(birth, ~full, (count > 0) & reversible)
-    row = TableRow(pose, jnp.where(birth, size, board.table_size[victim]), jnp.zeros((), pose.dtype), birth)
-    return _table_move(k_acc, state, problem, beta, config, slot, row, jnp.where(birth, parent, before_parent),
-                       jnp.where(birth, corner, before_corner), ratio, valid, 2, overflow=birth & full,
-                       extra_delta=extra_delta)
-
-
-def propose_reparent(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, leg_move=None):
-    """Change of parent: a leg picks uniformly among the null cause, every (table,
-    corner) within ``adopt_radius`` and its current parent; the Hastings factor is the
-    ratio of the two option counts (they differ when the current parent is far)."""
-    k_leg, k_new, k_acc = jax.random.split(key, 3)
-    board = state.board
-    j, n_legs = Q.choose(k_leg, board.leg_active)
-    corners = jax.vmap(lambda p, s: rect_corners(p, s[0], s[1]))(board.table_pose, board.table_size)  # [K, 4, 2]
-    dist2 = (corners[..., 0] - board.leg_pose[j, 0]) ** 2 + (corners[..., 1] - board.leg_pose[j, 1]) ** 2
-    near = (dist2 < config.adopt_radius**2) & board.table_active[:, None]
-    near = jnp.concatenate([jnp.ones(1, bool), near.reshape(-1)])  # option 0 is the null cause
-    old = leg_row(board, j)
-    has_parent = (old.parent >= 0) & board.table_active[jnp.clip(old.parent, 0)]
-    current = jnp.where(has_parent, 1 + old.parent * 4 + jnp.clip(old.corner, 0, 3), 0)
-    option_ids = jnp.arange(near.size)
-    options = near | (option_ids == current)
-    pick, n_forward = Q.choose(k_new, options)
-    n_reverse = jnp.sum(near | (option_ids == pick))
-    parent = jnp.where(pick == 0, -1, (pick - 1) // 4).astype(jnp.int32)
-    corner = jnp.where(pick == 0, -1, (pick - 1) % 4).astype(jnp.int32)
-    new_row = LegRow(old.pose, old.width, old.texture, parent, corner, old.active)
-    log_ratio_q = jnp.log(n_forward * 1.0) - jnp.log(n_reverse * 1.0)
-    return (leg_move or _leg_move)(k_acc, state, problem, beta, config, j, new_row, log_ratio_q, n_legs > 0, 3)
-
-
-def propose_leg_walk(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, leg_move=None):
-    """Random-walk move of one leg's pose (symmetric)."""
-    k_leg, k_step, k_acc = jax.random.split(key, 3)
-    j, n_legs = Q.choose(k_leg, state.board.leg_active)
-    old = leg_row(state.board, j)
-    pose = Q.walk_leg(k_step, old.pose, config.scales.walk_leg_xy, config.scales.walk_leg_theta, problem.leg_candidates)
-    new_row = LegRow(pose, old.width, old.texture, old.parent, old.corner, old.active)
-    return (leg_move or _leg_move)(k_acc, state, problem, beta, config, j, new_row, jnp.zeros(()), n_legs > 0, 4)
-
-
-def propose_table_walk(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, extra_delta=None):
-    """Random-walk move of one table's pose, its legs staying attached (symmetric). A
-    step across the end of the heading range continues on the table's other copy, so
-    its children's corner labels turn with it."""
-    k_table, k_step, k_acc = jax.random.split(key, 3)
-    board = state.board
-    k, n_tables = Q.choose(k_table, board.table_active)
-    old = table_row(board, k)
-    pose = Q.walk(k_step, old.pose, config.scales.walk_table_xy, config.scales.walk_table_theta, problem.table_candidates)
-    corner = board.leg_corner
-    if problem.table_candidates is None:
-        pose, flipped = Q.canonical_table_pose(pose)
-        corner = relabel_corner(corner, flipped & (board.leg_parent == k))
-    new_row = TableRow(pose, old.size, old.texture, old.active)
-    return _table_move(k_acc, state, problem, beta, config, k, new_row, board.leg_parent, corner,
-                       jnp.zeros(()), n_tables > 0, 5, extra_delta=extra_delta)
-
-
-PROPOSERS = (propose_leg_birth_death, propose_child_birth_death, propose_table_birth_death, propose_reparent,
-             propose_leg_walk, propose_table_walk)
-
-
-def as_kernel(proposer):
-    """A move as a kernel ``(key, state, problem, beta, config) -> (state, MoveInfo)``."""
-    def kernel(key, state: ChainState, problem: Problem, beta, config: SamplerConfig):
-        verdict, info = proposer(key, state, problem, beta, config)
-        return apply_verdict(state, verdict), info
-
-    kernel.__name__ = kernel.__qualname__ = proposer.__name__.removeprefix("propose_")
-    kernel.__doc__ = proposer.__doc__
-    return kernel
-
-
-leg_birth_death, child_birth_death, table_birth_death, reparent, leg_walk, table_walk = map(as_kernel, PROPOSERS)
-KERNELS = (leg_birth_death, child_birth_death, table_birth_death, reparent, leg_walk, table_walk)
 
 
 def prune(problem: Problem, state: ChainState) -> ChainState:

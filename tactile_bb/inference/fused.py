@@ -34,6 +34,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
+from tactile_bb.inference import moves
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference.diagnostics import acceptance_rates
 from tactile_bb.inference.tempering import rung_of_state, swap_rungs
@@ -165,29 +166,40 @@ def _from_bb(problem, state: FusedState, verdict: bb.Verdict) -> FusedVerdict:
                         _no_change(problem, state.cause_sums.dtype), verdict.leg_linked, verdict.log_joint)
 
 
-def _leg_move(key, state: FusedState, problem: FusedProblem, beta, config: bb.SamplerConfig, j, new_row: LegRow,
-              log_ratio_q, valid, move, overflow=False):
-    """The blackboard's leg move with the arena's local delta (it replaces
-    ``blackboard._leg_move`` in the shared proposers)."""
-    model, data, board = problem.model, problem.data, state.board
-    valid = valid & (~new_row.active | Q.in_domain(new_row.pose, data.domain))
+class FusedDraft(eqx.Module):
+    """A blackboard draft with the wall piece a wall move writes (slot in ``base``)."""
+
+    base: bb.Draft
+    wall_pose: Float[Array, "3"]
+    wall_active: Bool[Array, ""]
+
+
+def _no_wall(state: FusedState, draft: bb.Draft) -> FusedDraft:
+    return FusedDraft(draft, state.wall_pose[0], jnp.asarray(False))
+
+
+def evaluate_leg(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
+    """A leg draft's verdict by the arena's local delta (the block around the leg)."""
+    model, data, board, base, draft = problem.model, problem.data, state.board, config.base, fused.base
+    j, new_row = draft.slot, draft.leg
+    valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, data.domain))
     d_local, change, covered = delta_leg_local(model, data, board, state.cause_sums, j, new_row, state.wall_pose,
                                                state.wall_active)
     delta = delta_leg_structure(model.params, board, j, new_row) + d_local
-    links, supported = bb.leg_move_support(config, board, state.leg_linked, j, new_row,
-                                           leg_links_local(model, data, new_row, config.link_delta))
+    links, supported = bb.leg_move_support(base, board, state.leg_linked, j, new_row,
+                                           leg_links_local(model, data, new_row, base.link_delta))
     valid = valid & covered & supported
-    accept = bb._accept(key, log_ratio_q, delta, beta, valid, config)
+    accept = bb._accept(key, draft.log_ratio_q, delta, beta, valid, base)
     W = state.wall_pose.shape[0]
     verdict = FusedVerdict(
         jnp.where(accept, j, board.max_legs), new_row, jnp.int32(board.max_tables), table_row(board, 0),
         board.leg_parent, board.leg_corner, jnp.int32(W), state.wall_pose[0], jnp.asarray(False),
         BlockChange(jnp.where(accept, change.index, -1), change.sums),
         jnp.where(accept, links, state.leg_linked), state.log_joint + jnp.where(accept, delta, 0.0))
-    return verdict, bb.MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    return verdict, bb.MoveInfo(draft.move, accept, valid, draft.overflow)
 
 
-# ------------------------------------------------------------------ shapelet-driven kernels
+# ------------------------------------------------------------------ shapelet-driven draws
 def _log_trunc_normal(x, sigma):
     """Log density of a normal of spread ``sigma`` truncated to ``|x| <= 3 sigma``."""
     mass = math.erf(_TRUNC / math.sqrt(2))
@@ -276,9 +288,9 @@ def log_q_wall(pose, problem: FusedProblem, config: FusedConfig):
     return _log_mixture(per, valid, data.count, weight, Q._log_uniform(pose, data.domain, 2 * math.pi))
 
 
-def propose_leg_birth_death(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig):
+def draw_leg_birth_death(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
     """An orphan leg born behind a shapelet, paired with an orphan's death."""
-    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
+    k_dir, k_pose, k_pick = jax.random.split(key, 3)
     base, board, params = config.base, state.board, problem.params
     orphans = bb._orphans(board)
     birth = jax.random.bernoulli(k_dir)
@@ -288,30 +300,39 @@ def propose_leg_birth_death(key, state: FusedState, problem: FusedProblem, beta,
     log_q = log_q_orphan_leg(pose, problem, base.scales)
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, ~full, count > 0)
-    return _leg_move(k_acc, state, problem, beta, base, jnp.where(birth, free, victim),
-                     bb._new_leg(params, pose, -1, -1, birth), ratio, valid, 0, overflow=birth & full)
+    return _no_wall(state, bb.leg_draft(board, jnp.where(birth, free, victim), bb._new_leg(params, pose, -1, -1, birth),
+                                        ratio, valid, 0, overflow=birth & full))
 
 
-def _wall_move(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, w, pose, active, log_ratio_q,
-               valid, move, overflow=False):
-    model, data, base = problem.model, problem.data, config.base
-    valid = valid & (~active | Q.in_domain(pose, data.domain))
+def evaluate_wall(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
+    """A wall draft's verdict by the local delta of the blocks around the piece."""
+    model, data, base, draft = problem.model, problem.data, config.base, fused.base
+    w, pose, active = draft.slot, fused.wall_pose, fused.wall_active
+    valid = draft.valid & (~active | Q.in_domain(pose, data.domain))
     delta, change, covered, linked = delta_wall_local(model, data, state.arena_board, state.cause_sums, w, pose, active,
                                                       base.link_delta)
     valid = valid & covered & (~active | linked | (base.support == "full"))
-    accept = bb._accept(key, log_ratio_q, delta, beta, valid, base)
+    accept = bb._accept(key, draft.log_ratio_q, delta, beta, valid, base)
     board = state.board
     verdict = FusedVerdict(
         jnp.int32(board.max_legs), leg_row(board, 0), jnp.int32(board.max_tables), table_row(board, 0),
         board.leg_parent, board.leg_corner, jnp.where(accept, w, state.wall_pose.shape[0]), pose, active,
         BlockChange(jnp.where(accept, change.index, -1), change.sums), state.leg_linked,
         state.log_joint + jnp.where(accept, delta, 0.0))
-    return verdict, bb.MoveInfo(jnp.int32(move), accept, valid, jnp.asarray(overflow))
+    return verdict, bb.MoveInfo(draft.move, accept, valid, draft.overflow)
 
 
-def propose_wall_birth_death(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig):
+def _wall_draft(state: FusedState, w, pose, active, log_ratio_q, valid, move: int, overflow=False) -> FusedDraft:
+    board = state.board
+    base = bb.Draft(jnp.asarray(w, jnp.int32), leg_row(board, 0), table_row(board, 0), board.leg_parent,
+                    board.leg_corner, jnp.asarray(log_ratio_q, board.leg_pose.dtype), jnp.asarray(valid),
+                    jnp.int32(move), jnp.asarray(overflow))
+    return FusedDraft(base, pose, jnp.asarray(active))
+
+
+def draw_wall_birth_death(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
     """A wall piece born through a shapelet, paired with a piece's death."""
-    k_dir, k_pose, k_pick, k_acc = jax.random.split(key, 4)
+    k_dir, k_pose, k_pick = jax.random.split(key, 3)
     birth = jax.random.bernoulli(k_dir)
     free, full = bb._first_free(state.wall_active)
     victim, count = Q.choose(k_pick, state.wall_active)
@@ -319,22 +340,22 @@ def propose_wall_birth_death(key, state: FusedState, problem: FusedProblem, beta
     log_q = log_q_wall(pose, problem, config)
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, ~full, count > 0) & problem.model.walls
-    return _wall_move(k_acc, state, problem, beta, config, jnp.where(birth, free, victim), pose, birth, ratio, valid, 6,
-                      overflow=birth & full)
+    return _wall_draft(state, jnp.where(birth, free, victim), pose, birth, ratio, valid, 6, overflow=birth & full)
 
 
-def propose_wall_walk(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig):
+def draw_wall_walk(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
     """Random walk of one wall piece (symmetric)."""
-    k_wall, k_step, k_acc = jax.random.split(key, 3)
+    k_wall, k_step = jax.random.split(key)
     w, count = Q.choose(k_wall, state.wall_active)
     pose = Q.walk(k_step, state.wall_pose[w], config.wall_walk_xy, config.wall_walk_theta)
-    return _wall_move(k_acc, state, problem, beta, config, w, pose, jnp.asarray(True), jnp.zeros(()), count > 0, 7)
+    return _wall_draft(state, w, pose, True, jnp.zeros(()), count > 0, 7)
 
 
-def _shared(proposer):
-    """A blackboard proposer that evaluates leg moves through the arena's local delta."""
-    def run(key, state, problem, beta, config: FusedConfig):
-        return proposer(key, state, problem, beta, config.base, leg_move=_leg_move)
+def _shared(draw):
+    """A blackboard draw (it reads no shapelet) on the arena's board."""
+    def run(key, state, problem, config: FusedConfig):
+        return _no_wall(state, draw(key, state, problem, config.base))
+    run.__name__ = draw.__name__
     return run
 
 
@@ -347,18 +368,20 @@ def _wall_crossing_delta(state: FusedState, problem: FusedProblem, k, new_row: T
     return change * jnp.log(model.params.eps_o)
 
 
-def _table(proposer):
-    """A blackboard table proposer (no shapelet enters a table move; the walls it
-    crosses do)."""
-    def run(key, state, problem, beta, config: FusedConfig):
-        verdict, info = proposer(key, state, problem, beta, config.base, extra_delta=_wall_crossing_delta)
-        return _from_bb(problem, state, verdict), info
-    return run
+def evaluate_table(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
+    """A table draft's verdict: the blackboard's, plus the walls it crosses (no
+    shapelet enters a table move)."""
+    verdict, info = bb.evaluate_table(key, state, problem, beta, config.base, fused.base,
+                                      extra_delta=_wall_crossing_delta)
+    return _from_bb(problem, state, verdict), info
 
 
-PROPOSERS = (propose_leg_birth_death, _shared(bb.propose_child_birth_death), _table(bb.propose_table_birth_death),
-             _shared(bb.propose_reparent), _shared(bb.propose_leg_walk), _table(bb.propose_table_walk),
-             propose_wall_birth_death, propose_wall_walk)
+DRAWS = (draw_leg_birth_death, _shared(moves.draw_child_birth_death), _shared(moves.draw_table_birth_death),
+         _shared(moves.draw_reparent), _shared(moves.draw_leg_walk), _shared(moves.draw_table_walk),
+         draw_wall_birth_death, draw_wall_walk)
+LEG, TABLE, WALL = 0, 1, 2
+MOVE_KINDS = (LEG, LEG, TABLE, LEG, LEG, TABLE, WALL, WALL)
+EVALUATIONS = (evaluate_leg, evaluate_table, evaluate_wall)  # indexed by kind
 
 
 # ------------------------------------------------------------------ states
@@ -429,12 +452,20 @@ def _step(key, move_key, states: FusedState, problem, betas, config: FusedConfig
     """One move (the type shared by every chain) for a flat batch of chains."""
     probs = np.asarray(config.move_probs) / sum(config.move_probs)
     move = jax.random.choice(move_key, NUM_MOVES, p=jnp.asarray(probs))
-    keys = jax.random.split(key, betas.shape[0])
+    keys = jax.random.split(key, (betas.shape[0], 2))
+    draw_keys, accept_keys = keys[:, 0], keys[:, 1]
 
-    def branch(proposer):
-        return lambda: jax.vmap(lambda k, s, b: proposer(k, s, problem, b, config))(keys, states, betas)
+    def draw(fn):
+        return lambda: jax.vmap(lambda k, s: fn(k, s, problem, config))(draw_keys, states)
 
-    verdicts, info = jax.lax.switch(move, [branch(p) for p in PROPOSERS])
+    def evaluate(fn):
+        return lambda drafts: jax.vmap(lambda k, s, b, d: fn(k, s, problem, b, config, d))(accept_keys, states, betas,
+                                                                                            drafts)
+
+    # The draws, then the evaluation of the move's kind: the leg evaluation, the
+    # costliest, is compiled once for the five moves that share it.
+    drafts = jax.lax.switch(move, [draw(fn) for fn in DRAWS])
+    verdicts, info = jax.lax.switch(jnp.asarray(MOVE_KINDS)[move], [evaluate(fn) for fn in EVALUATIONS], drafts)
     return apply_verdicts(states, verdicts), info
 
 

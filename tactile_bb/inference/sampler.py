@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 from tactile_bb.inference import blackboard as bb
+from tactile_bb.inference import moves
 from tactile_bb.inference.diagnostics import acceptance_rates
 from tactile_bb.inference.tempering import TemperedTrace, run_tempered
 from tactile_bb.models import Board, canonical_board, validate_board, validate_shapelets
@@ -86,16 +87,25 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
     probs = jnp.asarray(config.move_probs) / sum(config.move_probs)
     move = jax.random.choice(k_move, bb.NUM_MOVES, p=probs)
     batch_shape = betas.shape
-    keys = jax.random.split(k_chains, int(np.prod(batch_shape))).reshape(batch_shape + k_chains.shape)
+    keys = jax.random.split(k_chains, batch_shape + (2,))
+    lead = (slice(None),) * len(batch_shape)  # typed or raw keys alike
+    draw_keys, accept_keys = keys[lead + (0,)], keys[lead + (1,)]
 
     batched = lambda fn: _over_chains(fn, chain_axes)
 
-    def branch(proposer):
-        return lambda: batched(lambda k, s, b: proposer(k, s, problem, b, config))(keys, states, betas)
+    def draw(fn):
+        return lambda: batched(lambda k, s: fn(k, s, problem, config))(draw_keys, states)
 
-    # The switch returns verdicts (a few rows per chain), applied to the boards
-    # outside it, in place.
-    verdicts, info = jax.lax.switch(move, [branch(proposer) for proposer in bb.PROPOSERS])
+    def evaluate(fn):
+        return lambda drafts: batched(lambda k, s, b, d: fn(k, s, problem, b, config, d))(accept_keys, states, betas,
+                                                                                           drafts)
+
+    # Two switches on the batch's shared move: the draws, then the evaluation of the
+    # move's kind (each compiled once, however many moves share it). They return
+    # verdicts (a few rows per chain), applied to the boards outside, in place.
+    drafts = jax.lax.switch(move, [draw(fn) for fn in moves.DRAWS])
+    kind = jnp.asarray(moves.MOVE_KINDS)[move]
+    verdicts, info = jax.lax.switch(kind, [evaluate(fn) for fn in moves.EVALUATIONS], drafts)
     states = batched(bb.apply_verdict)(states, verdicts)
     return bb.track_map(states), info
 

@@ -298,13 +298,19 @@ def wall_shapelet_log_terms(model: ArenaModel, pose, active, xy, theta, mask) ->
 
 def wall_overlap_counts(model: ArenaModel, wall_pose, wall_active, pose, active, exclude) -> Int[Array, ""]:
     """How many active pieces other than slot ``exclude`` cover the same stretch as a
-    piece at ``pose`` (more than half of it): facing within an eighth of a turn,
-    centres within half a length along it and a reach across."""
-    nx, ny = jnp.cos(pose[2]), jnp.sin(pose[2])
-    dx, dy = wall_pose[:, 0] - pose[0], wall_pose[:, 1] - pose[1]
-    normal, along = nx * dx + ny * dy, nx * dy - ny * dx
+    piece at ``pose`` (more than half of it): facing within an eighth of a turn, each
+    centre within half a length along the other piece and a reach across it."""
+    # Measured in both pieces' frames: in one frame alone the relation is not
+    # symmetric, and the full log-joint's pair count (half the sum of these counts)
+    # would then disagree with a move's change of one piece's count.
+    def within(x, y, theta, px, py):  # (px, py) near the piece at (x, y, theta)?
+        nx, ny = jnp.cos(theta), jnp.sin(theta)
+        dx, dy = px - x, py - y
+        return (jnp.abs(nx * dy - ny * dx) < model.wall_length / 2) & (jnp.abs(nx * dx + ny * dy) < model.wall_reach)
+
     facing = jnp.cos(wall_pose[:, 2] - pose[2]) > math.cos(_QUARTER / 2)
-    hit = facing & (jnp.abs(along) < model.wall_length / 2) & (jnp.abs(normal) < model.wall_reach)
+    hit = (facing & within(pose[0], pose[1], pose[2], wall_pose[:, 0], wall_pose[:, 1])
+           & within(wall_pose[:, 0], wall_pose[:, 1], wall_pose[:, 2], pose[0], pose[1]))
     others = wall_active & (jnp.arange(wall_pose.shape[0]) != exclude)
     return jnp.where(active, jnp.sum(hit & others), 0)
 

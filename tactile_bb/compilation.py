@@ -1,0 +1,49 @@
+"""JAX's persistent compilation cache, on by default for the command line.
+
+A first ``tactile-bb map`` spends most of its time compiling; with the cache, later
+processes load the compiled programs from disk instead (JAX keys each entry by the
+program, the device and the JAX/XLA versions, so a stale entry is never used).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import jax
+
+ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") disables it
+
+
+def default_cache_dir() -> Path:
+    """``$TACTILE_BB_CACHE_DIR``, else ``$XDG_CACHE_HOME/tactile_bb/jax`` (``~/.cache`` by default)."""
+    if os.environ.get(ENV_DIR):
+        return Path(os.environ[ENV_DIR]).expanduser()
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return root / "tactile_bb" / "jax"
+
+
+def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.2) -> Path | None:
+    """Store compiled programs under ``path`` (default ``default_cache_dir()``) and load
+    them in later processes; programs that compile in under ``min_compile_seconds`` are
+    not stored. Returns the folder in use, or None where the cache is off: disabled
+    by ``TACTILE_BB_CACHE_DIR=off``, or the folder cannot be written (a warning, never
+    an error: the cache only saves time). A cache folder already chosen through JAX's
+    own setting (``JAX_COMPILATION_CACHE_DIR``) is kept."""
+    if os.environ.get(ENV_DIR, None) in ("off", "0") or (ENV_DIR in os.environ and not os.environ[ENV_DIR]):
+        return None
+    if path is None and jax.config.jax_compilation_cache_dir:
+        return Path(jax.config.jax_compilation_cache_dir)
+    folder = Path(path).expanduser() if path is not None else default_cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        warnings.warn(f"compilation cache off: cannot write {folder} ({err.strerror or err})", stacklevel=2)
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
+    return folder

@@ -1,0 +1,50 @@
+"""The persistent compilation cache the command line turns on: a second process loads
+what the first compiled; off when asked; an unwritable folder costs a warning only."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from tactile_bb.compilation import use_compilation_cache
+
+_COMPILE_ONCE = """
+    import json, os, jax, jax.numpy as jnp
+    from tactile_bb.compilation import use_compilation_cache
+    events = []
+    jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+    folder = use_compilation_cache(min_compile_seconds=0)
+    jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T)(jnp.ones((8, 8))).block_until_ready()
+    print(json.dumps(dict(folder=str(folder), hits=events.count("/jax/compilation_cache/cache_hits"),
+                          misses=events.count("/jax/compilation_cache/cache_misses"))))
+"""
+
+
+def test_a_second_process_loads_what_the_first_compiled(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["TACTILE_BB_CACHE_DIR"] = str(tmp_path / "cache")
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", textwrap.dedent(_COMPILE_ONCE)], env=env, capture_output=True,
+                             text=True)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert runs[0]["folder"] == str(tmp_path / "cache")
+    assert runs[0]["misses"] >= 1 and runs[0]["hits"] == 0
+    assert runs[1]["hits"] == runs[0]["misses"] and runs[1]["misses"] == 0
+    assert any((tmp_path / "cache").iterdir())
+
+
+def test_the_cache_is_off_when_asked(monkeypatch):
+    monkeypatch.setenv("TACTILE_BB_CACHE_DIR", "off")
+    assert use_compilation_cache() is None
+
+
+def test_an_unwritable_cache_folder_costs_a_warning_only(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.warns(UserWarning, match="compilation cache off: cannot write"):
+        assert use_compilation_cache(blocker / "cache") is None
