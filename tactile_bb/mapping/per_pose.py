@@ -100,6 +100,26 @@ class MappingResult:
         return out
 
 
+# The small steps around the sampler run compiled, one program each: op by op, each of
+# their dozens of operations would be compiled on its own at a first run.
+_noisy_jit = jax.jit(noisy_shapelets)
+
+
+@jax.jit
+def _queues_and_domains(xy, theta, mask, margin):
+    dtype = jnp.zeros(()).dtype
+    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype),
+                          jnp.asarray(mask))
+    return shapelets, jax.vmap(lambda s: domain_around(s, margin))(shapelets)
+
+
+@jax.jit
+def _best_boards(states) -> Board:
+    """Each problem's MAP board over its chains."""
+    best = jnp.argmax(states.map_log_joint, -1)
+    return jax.tree.map(lambda x: x[jnp.arange(best.shape[0]), best], states.map_board)
+
+
 def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot(),
                      sensor: PhysicalSensor | None = None):
     """Contacts at every pose and their reports ``(xy [P, W, 2], theta [P, W], contacts)``.
@@ -109,7 +129,7 @@ def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, ro
     walls = jnp.asarray(np.asarray(arena.walls, float))
     contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs, arena.leg_width, walls)
     if sensor is None:
-        xy, theta = noisy_shapelets(key, contacts, noise.sigma_r, noise.sigma_theta)
+        xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
     else:
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
         radial, theta = physical_reports(rng, sensor, contacts.touched, contacts.radial, contacts.normal,
@@ -159,7 +179,9 @@ def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets, max_
     return jax.vmap(one)(boards, shapelets)
 
 
-_polish_jit = jax.jit(polish_tables, static_argnums=3)
+# The polish moves headings freely; the board's copy is the canonical one.
+_polish_jit = jax.jit(lambda params, boards, shapelets, max_steps: canonical_board(
+    polish_tables(params, boards, shapelets, max_steps)), static_argnums=3)
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
@@ -181,24 +203,20 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise, sensor=sensor)
     stages.end("contacts")
     stages.begin(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
-    dtype = jnp.zeros(()).dtype
-    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
-    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
+    shapelets, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0)
     empty = Board.empty(settings.max_tables, settings.max_legs, params)
     keys = jax.random.split(k_infer, poses.shape[0])
     result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
                          settings.sampler_config())
-    best = jnp.argmax(result.states.map_log_joint, -1)
-    boards = jax.tree.map(lambda x: x[jnp.arange(poses.shape[0]), best], result.states.map_board)
+    boards = _best_boards(result.states)
     raw = np.asarray(boards.table_pose)
     stages.end("inference")
     stages.begin("polish")
     if settings.polish:
         # On one device: the sampler's boards are bit-identical for any device split,
         # but BFGS would amplify the last-bit differences of another shard layout.
-        # The polish moves headings freely; the board's copy is the canonical one.
         boards, polish_shapelets = jax.device_put((boards, shapelets), jax.devices()[0])
-        boards = canonical_board(_polish_jit(params, boards, polish_shapelets, settings.polish_steps))
+        boards = _polish_jit(params, boards, polish_shapelets, settings.polish_steps)
     stages.end("polish", boards)
     stages.begin("scoring")
     active = np.asarray(boards.table_active)
