@@ -26,10 +26,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 import tactile_bb as tbb  # noqa: E402
+from tactile_bb.compilation import use_quick_cpu_compilation  # noqa: E402
 from tactile_bb.files import atomic_write, write_json  # noqa: E402
 from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
 
-use_cpu_cores()  # as the CLI does: batches spread over every core of a CPU
+use_quick_cpu_compilation()  # as the CLI does: a lighter LLVM level on a CPU,
+use_cpu_cores()  # and batches spread over every core
 from tactile_bb.inference import Problem, SamplerConfig  # noqa: E402
 from tactile_bb.inference.reference import reference_chains  # noqa: E402
 from tactile_bb.inference.sampler import _anneal  # noqa: E402
@@ -274,8 +276,9 @@ def bench_moves(quick, chains=None):
 
 _FIRST_AND_SECOND = """
 import sys, time
-from tactile_bb.compilation import use_compilation_cache
+from tactile_bb.compilation import use_compilation_cache, use_quick_cpu_compilation
 from tactile_bb.parallel import use_cpu_cores
+use_quick_cpu_compilation()
 use_cpu_cores(warn=False)
 use_compilation_cache()
 from tactile_bb.sim.arena import paper_arena
@@ -296,14 +299,17 @@ print(*times)
 """
 
 
-def first_and_second(mode: str, quick: bool, cache_dir) -> tuple[float, float]:
+def first_and_second(mode: str, quick: bool, cache_dir, xla_flags: str | None = None) -> tuple[float, float]:
     """Wall times of a first and a second map (seeds 0, 1) in a fresh process whose
-    persistent compilation cache is ``cache_dir`` (as the command line runs them)."""
+    persistent compilation cache is ``cache_dir`` (as the command line runs them),
+    with ``XLA_FLAGS`` replaced by ``xla_flags`` if given."""
     import os
     import subprocess
 
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
     out = subprocess.run([sys.executable, "-c", _FIRST_AND_SECOND, mode, "quick" if quick else "full"], env=env,
                          capture_output=True, text=True, check=False)
     if out.returncode:
@@ -327,8 +333,20 @@ def compile_rows(name: str, mode: str, quick: bool):
 
 def bench_map(quick):
     """The paper's 400-pose map: a second run, a first run's compilation with a cold
-    cache and with a warm one (fresh processes, as ``tactile-bb map`` runs)."""
-    return compile_rows("map_400_poses", "paper", quick)
+    cache and with a warm one (fresh processes, as ``tactile-bb map`` runs); on a CPU
+    also both at XLA's default optimisation level (``_xla_o2``) beside the command
+    line's level 1, in the same run."""
+    import tempfile
+
+    from tactile_bb.compilation import OPT_FLAG
+
+    rows = compile_rows("map_400_poses", "paper", quick)
+    if jax.devices()[0].platform == "cpu":
+        with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
+            first, second = first_and_second("paper", quick, cache, f"{OPT_FLAG}=2")
+        rows += [("map_400_poses_xla_o2", 400, second, "s"),
+                 ("map_400_poses_compile_xla_o2", 400, max(first - second, 0.0), "s")]
+    return rows
 
 
 def bench_compile(quick):

@@ -1,4 +1,5 @@
-"""JAX's persistent compilation cache, on by default for the command line.
+"""Compile less: JAX's persistent compilation cache and a lighter CPU optimisation
+level, both on by default for the command line.
 
 A first ``tactile-bb map`` spends most of its time compiling; with the cache, later
 processes load the compiled programs from disk instead (JAX keys each entry by the
@@ -7,6 +8,7 @@ program, the device and the JAX/XLA versions, so a stale entry is never used).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import warnings
 from pathlib import Path
@@ -14,6 +16,25 @@ from pathlib import Path
 import jax
 
 ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") disables it
+OPT_FLAG = "--xla_backend_optimization_level"
+# Any PJRT plugin (CUDA, ROCm) installs the jax_plugins namespace; TPUs come with libtpu.
+ACCELERATOR_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu")
+
+
+def use_quick_cpu_compilation(level: int = 1) -> bool:
+    """Compile CPU programs at LLVM optimisation ``level`` (XLA's default is 2).
+
+    Level 1 compiles the sampler's programs about a quarter to 40 % faster on a 2-core
+    CPU, and they run as fast (benchmarks/NOTES.md); level 0 compiles in half the time
+    but runs three times slower. Sets ``XLA_FLAGS``, so it must run before JAX starts
+    its backends. Changes nothing where the flag is already set (the user's choice
+    stands) or an accelerator plugin is installed (the flag would reach its compiler
+    too). Returns whether it set the flag."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if OPT_FLAG in flags or any(importlib.util.find_spec(name) for name in ACCELERATOR_PLUGINS):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {OPT_FLAG}={int(level)}".strip()
+    return True
 
 
 def default_cache_dir() -> Path:

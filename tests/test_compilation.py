@@ -1,5 +1,6 @@
 """The persistent compilation cache the command line turns on: a second process loads
-what the first compiled; off when asked; an unwritable folder costs a warning only."""
+what the first compiled; off when asked; an unwritable folder costs a warning only.
+And the lighter CPU optimisation level: set once, never over a user's own choice."""
 
 import json
 import os
@@ -48,3 +49,20 @@ def test_an_unwritable_cache_folder_costs_a_warning_only(tmp_path):
     blocker.write_text("")
     with pytest.warns(UserWarning, match="compilation cache off: cannot write"):
         assert use_compilation_cache(blocker / "cache") is None
+
+
+def test_quick_cpu_compilation_sets_the_level_once_and_keeps_a_users_choice(monkeypatch):
+    from tactile_bb import compilation
+
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: None)  # a CPU-only install
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert compilation.use_quick_cpu_compilation()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=1"
+    assert not compilation.use_quick_cpu_compilation()  # already set: unchanged
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3")
+    assert not compilation.use_quick_cpu_compilation()
+    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
+    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_plugins")  # a GPU plugin
+    assert not compilation.use_quick_cpu_compilation()
+    assert "XLA_FLAGS" not in os.environ

@@ -42,6 +42,43 @@ def _scene(free_segments=()):
 SWEPT = [((3.6, y), (6.4, y)) for y in np.linspace(4.7, 5.3, 49)]
 
 
+# Each branch of a move, and the full recomputations it is checked against, compiled
+# once: run op by op, this test compiled some 1 700 small programs.
+@jax.jit
+def _leg_move(model, data, arena, sums, j, new):
+    d_local, change, covered = delta_leg_local(model, data, arena.board, sums, j, new, arena.wall_pose,
+                                               arena.wall_active)
+    after = ArenaBoard(set_leg(arena.board, j, new), arena.wall_pose, arena.wall_active)
+    return delta_leg_structure(model.params, arena.board, j, new) + d_local, change, covered, after
+
+
+@jax.jit
+def _wall_move(model, data, arena, sums, w, pose):
+    delta, change, covered, _ = delta_wall_local(model, data, arena, sums, w, pose, jnp.asarray(True), 9.0)
+    return delta, change, covered, ArenaBoard(arena.board, arena.wall_pose.at[w].set(pose),
+                                              arena.wall_active.at[w].set(True))
+
+
+@jax.jit
+def _table_move(model, data, arena, sums, lj, row):
+    state = F.FusedState(arena.board, arena.wall_pose, arena.wall_active, sums, jnp.zeros(8, bool), lj)
+    delta = (delta_table(model.params, arena.board, 0, row, arena.board.leg_parent, arena.board.leg_corner)
+             + F._wall_crossing_delta(state, F.FusedProblem(model, data), 0, row))
+    return delta, ArenaBoard(set_table(arena.board, 0, row), arena.wall_pose, arena.wall_active)
+
+
+@jax.jit
+def _recomputed(model, data, after, sums, change):
+    """The full log-joint and cause sums of ``after``, their local counterparts, and
+    ``sums`` updated at the move's block only."""
+    full_sums = shapelet_cause_sums(model, after, data.shapelets)
+    local_sums = local_cause_sums(model, after, data)
+    updated = None if change is None else sums.at[jnp.where(change.index >= 0, change.index, sums.shape[0])].set(
+        change.sums, mode="drop")
+    return (arena_log_joint(model, after, data), arena_log_joint(model, after, data, local_sums), full_sums,
+            local_sums, updated)
+
+
 def test_local_deltas_match_the_full_log_joint():
     model, data = _scene(SWEPT[:6])
     rng = np.random.default_rng(0)
@@ -49,49 +86,37 @@ def test_local_deltas_match_the_full_log_joint():
     board = set_table(arena.board, 0, TableRow(jnp.array([4.0, 3.0, 0.1]), PARAMS.table_size, jnp.zeros(()), jnp.asarray(True)))
     arena = ArenaBoard(board, arena.wall_pose.at[0].set(jnp.array([1.0, 0.02, 1.55])), arena.wall_active.at[0].set(True))
     sums = shapelet_cause_sums(model, arena, data.shapelets)
+    lj = arena_log_joint(model, arena, data)
     checked = 0
     for step in range(12):
-        lj = arena_log_joint(model, arena, data)
         if step % 3 == 0:  # a leg: birth near a report, or a move
             j = step // 3 % 4
             pose = jnp.asarray([5.0, 5.0, 0.0] + rng.normal(0, [0.1, 0.1, 0.05]))
             new = LegRow(pose, jnp.asarray(PARAMS.leg_width), jnp.zeros(()), jnp.int32(0 if j == 1 else -1),
                          jnp.int32(2 if j == 1 else -1), jnp.asarray(True))
-            d_local, change, covered = delta_leg_local(model, data, arena.board, sums, j, new, arena.wall_pose,
-                                                       arena.wall_active)
-            delta = delta_leg_structure(PARAMS, arena.board, j, new) + d_local
-            after = ArenaBoard(set_leg(arena.board, j, new), arena.wall_pose, arena.wall_active)
+            delta, change, covered, after = _leg_move(model, data, arena, sums, j, new)
         elif step % 3 == 1:  # a wall piece: birth or move along the wall
             w = step // 3 % 3
             pose = jnp.asarray([1.0 + 0.5 * w, 0.0, math.pi / 2] + rng.normal(0, [0.05, 0.05, 0.03]))
-            delta, change, covered, _ = delta_wall_local(model, data, arena, sums, w, pose, jnp.asarray(True), 9.0)
-            after = ArenaBoard(arena.board, arena.wall_pose.at[w].set(pose), arena.wall_active.at[w].set(True))
+            delta, change, covered, after = _wall_move(model, data, arena, sums, w, pose)
         else:  # the table moves: the paper's delta plus its conflicts with the walls
             row = TableRow(jnp.asarray([4.0, 3.0, 0.1] + rng.normal(0, [0.5, 0.5, 0.1])), PARAMS.table_size,
                            jnp.zeros(()), jnp.asarray(True))
-            state = F.FusedState(arena.board, arena.wall_pose, arena.wall_active, sums, jnp.zeros(8, bool), lj)
-            problem = F.FusedProblem(model, data)
-            delta = (delta_table(PARAMS, arena.board, 0, row, arena.board.leg_parent, arena.board.leg_corner)
-                     + F._wall_crossing_delta(state, problem, 0, row))
-            change, covered = None, True
-            after = ArenaBoard(set_table(arena.board, 0, row), arena.wall_pose, arena.wall_active)
+            (delta, after), change, covered = _table_move(model, data, arena, sums, lj, row), None, True
         assert bool(covered)
-        expected = arena_log_joint(model, after, data) - lj
+        full_lj, local_lj, full_sums, local_sums, updated = _recomputed(model, data, after, sums, change)
         # In float64 (the suite enables x64) a difference of two log-joints of about
         # 1e2 nats carries round-off near 1e-13: 1e-9 would catch any missed factor.
-        np.testing.assert_allclose(float(delta), float(expected), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(float(delta), float(full_lj - lj), rtol=1e-9, atol=1e-9)
         # The refresh's sums, from each object's block, are the full pass's.
-        np.testing.assert_allclose(np.asarray(local_cause_sums(model, after, data)),
-                                   np.asarray(shapelet_cause_sums(model, after, data.shapelets)), rtol=1e-12)
-        local_lj = arena_log_joint(model, after, data, local_cause_sums(model, after, data))
-        np.testing.assert_allclose(float(local_lj), float(arena_log_joint(model, after, data)), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(local_sums), np.asarray(full_sums), rtol=1e-12)
+        np.testing.assert_allclose(float(local_lj), float(full_lj), rtol=1e-12)
         if change is not None:  # the cached sums, updated at the block only, are the exact sums
             index = np.asarray(change.index)
-            sums = sums.at[jnp.where(change.index >= 0, change.index, sums.shape[0])].set(change.sums, mode="drop")
-            np.testing.assert_allclose(np.asarray(sums), np.asarray(shapelet_cause_sums(model, after, data.shapelets)),
-                                       rtol=1e-9)
+            sums = updated
+            np.testing.assert_allclose(np.asarray(sums), np.asarray(full_sums), rtol=1e-9)
             assert np.all(index[index >= 0] < data.shapelets.capacity)
-        arena = after
+        arena, lj = after, full_lj
         checked += 1
     assert checked == 12
 

@@ -18,8 +18,11 @@ STRAIGHT = Robot(whisker_angles=(0.0,), sweep=0.0, sweep_samples=1)
 NO_WALLS = jnp.array([[100.0, 100.0, 101.0, 100.0]])
 
 
+_whisker_contacts = jax.jit(whisker_contacts, static_argnums=0)  # one compile per robot and shapes
+
+
 def _contact(robot, pose, legs, walls=NO_WALLS):
-    c = whisker_contacts(robot, jnp.asarray([pose], float), jnp.asarray(legs, float).reshape(-1, 3), 0.5, walls)
+    c = _whisker_contacts(robot, jnp.asarray([pose], float), jnp.asarray(legs, float).reshape(-1, 3), 0.5, walls)
     return jax.tree.map(lambda x: np.asarray(x)[0, 0], c)
 
 

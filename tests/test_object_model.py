@@ -29,7 +29,7 @@ def test_log_joint_matches_reference_on_200_boards():
     assert got.dtype == np.float64
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=0)
     # The random scenes exercise every factor group.
-    terms = jax.vmap(tbb.log_joint_terms, in_axes=(None, 0, 0))(P, boards, shapelets)
+    terms = jax.jit(jax.vmap(tbb.log_joint_terms, in_axes=(None, 0, 0)))(P, boards, shapelets)
     assert np.any(np.asarray(terms.overlaps) < 0)
     assert np.ptp(np.asarray(terms.shapelets)) > 1
 
@@ -113,7 +113,7 @@ def test_gradients_are_finite():
         b = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, (table_pose, leg_pose))
         return log_joint(P, b, eqx.tree_at(lambda s: s.xy, shapelets, xy))
 
-    grads = jax.grad(f, argnums=(0, 1, 2))(board.table_pose, board.leg_pose, shapelets.xy)
+    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(board.table_pose, board.leg_pose, shapelets.xy)
     for g in grads:
         assert np.all(np.isfinite(np.asarray(g)))
     assert np.any(np.asarray(grads[1]) != 0)

@@ -68,7 +68,7 @@ def test_rjmcmc_matches_enumerated_posterior_and_paper_rule_does_not():
     assert tv_paper > 3 * tv_exact
 
 
-def test_same_key_same_result_and_compiles_once():
+def test_same_key_same_result_and_compiles_once_for_any_schedule_length():
     problem = make_problem()
     empty = tbb.Board.empty(MAX_TABLES, MAX_LEGS)
     config = SamplerConfig(refresh_every=7)
@@ -78,7 +78,13 @@ def test_same_key_same_result_and_compiles_once():
     b = anneal(jax.random.key(3), problem, empty, schedule, 8, config)
     shifted = eqx.tree_at(lambda p: p.shapelets.xy, problem, problem.shapelets.xy + 0.01)
     c = anneal(jax.random.key(4), shifted, empty, schedule, 8, config)
+    # Another length pads to the same bucket: no new compilation, and the padding
+    # changes nothing (step t's keys do not depend on the length).
+    shorter = anneal(jax.random.key(3), problem, empty, schedule[:3], 8, config)
     assert TRACE_COUNTS["anneal"] - before == 1
+    assert shorter.log_joint_trace.shape[0] == 3 and a.log_joint_trace.shape[0] == schedule.shape[0]
+    np.testing.assert_array_equal(shorter.log_joint_trace, a.log_joint_trace[:3])
+    assert float(shorter.stats.proposed.sum()) == 3 * 8
     np.testing.assert_array_equal(a.log_joint_trace, b.log_joint_trace)
     assert not np.array_equal(np.asarray(a.log_joint_trace), np.asarray(c.log_joint_trace))
 

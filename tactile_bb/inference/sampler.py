@@ -155,13 +155,17 @@ def init_states(problem: bb.Problem, board: Board, batch_shape: tuple[int, ...],
 TRACE_COUNTS: collections.Counter = collections.Counter()  # how often each driver was traced
 
 
-def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace: bool = True, move_key=None):
+def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace: bool = True, move_key=None,
+            num_steps=None):
+    """``num_steps`` (traced): run only the schedule's first steps, the rest being padding
+    (the keys of step t do not depend on the schedule's length, so a padded run is the
+    unpadded one)."""
     TRACE_COUNTS["anneal"] += 1
     states = init_states(problem, board, (num_chains,), config)
     T = schedule.shape[0]
     move_keys = jax.random.split(jax.random.fold_in(key, 1) if move_key is None else move_key, T)
 
-    def body(carry, inputs):
+    def step(carry, inputs):
         states, stats = carry
         t, beta, k, k_move = inputs
         betas = jnp.full((num_chains,), beta, states.log_joint.dtype)
@@ -171,12 +175,25 @@ def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace
             return (states, _accumulate(stats, info)), None
         return (states, _accumulate(stats, info)), (states.log_joint, states.board.num_tables)
 
+    def body(carry, inputs):
+        if num_steps is None:
+            return step(carry, inputs)
+        # A padding step passes the chains through; its trace entries are dropped later.
+        skip = lambda carry, inputs: (carry, jax.tree.map(jnp.zeros_like, jax.eval_shape(step, carry, inputs)[1]))
+        return jax.lax.cond(inputs[0] < num_steps, step, skip, carry, inputs)
+
     (states, stats), traces = jax.lax.scan(
         body, (states, _empty_stats()), (jnp.arange(T), schedule, jax.random.split(key, T), move_keys))
     lj, nt = traces if record_trace else (jnp.zeros((0, num_chains)), jnp.zeros((0, num_chains), jnp.int32))
     # A final refresh makes the reported log-joints exact.
     states = jax.vmap(lambda s: bb.refresh(problem, s))(states)
     return RunResult(states, lj, nt, stats)
+
+
+def schedule_bucket(num_steps: int) -> int:
+    """The padded length ``anneal`` compiles for: a power of two, at least 1024, so that
+    schedules of other lengths reuse one compiled program."""
+    return 1 << max(10, (int(num_steps) - 1).bit_length())
 
 
 anneal_jit = eqx.filter_jit(_anneal)
@@ -237,10 +254,18 @@ def _check(problem: bb.Problem, board: Board, num_chains: int):
 def anneal(key: PRNGKeyArray, problem: bb.Problem, board: Board, schedule: Float[Array, " T"], num_chains: int,
            config: bb.SamplerConfig = bb.SamplerConfig()) -> RunResult:
     """Annealed blackboard sampling: ``num_chains`` chains from ``board`` through the
-    inverse temperatures ``schedule`` (one move per chain per step)."""
+    inverse temperatures ``schedule`` (one move per chain per step). Compiled for
+    ``schedule_bucket(T)`` steps, so schedules of lengths in one bucket share a program."""
     _check(problem, board, num_chains)
     schedule = _check_schedule(schedule)
-    return anneal_jit(key, problem, board, schedule, int(num_chains), config)
+    num_steps = schedule.shape[0]
+    # Padded to a bucket: a new schedule length is not a new compilation.
+    pad = (0, schedule_bucket(num_steps) - num_steps)
+    padded = (jnp.pad(schedule, pad, constant_values=1.0) if isinstance(schedule, jax.core.Tracer)
+              else jnp.asarray(np.pad(np.asarray(schedule), pad, constant_values=1.0)))
+    result = anneal_jit(key, problem, board, padded, int(num_chains), config, num_steps=jnp.int32(num_steps))
+    return eqx.tree_at(lambda r: (r.log_joint_trace, r.num_tables_trace), result,
+                       (result.log_joint_trace[:num_steps], result.num_tables_trace[:num_steps]))
 
 
 def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):

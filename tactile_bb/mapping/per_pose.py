@@ -8,6 +8,7 @@ the trajectory (MODEL.md section 6); results come back as plain data
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -162,9 +163,11 @@ def model_params(arena: Arena, sensor: PhysicalSensor | None = None) -> ModelPar
                              leg_width=arena.leg_width, **sigmas)
 
 
+@functools.partial(jax.jit, static_argnames="max_steps")
 def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets, max_steps: int = 200) -> Board:
     """Structure fixed, maximise the log-joint over every active pose (BFGS, optimistix,
-    at most ``max_steps`` iterations; a board keeps its poses unless the result is better)."""
+    at most ``max_steps`` iterations; a board keeps its poses unless the result is better).
+    One compiled call per batch shape and ``max_steps``."""
     def one(board, sh):
         def loss(y, _):
             b = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, y)
@@ -181,7 +184,7 @@ def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets, max_
 
 # The polish moves headings freely; the board's copy is the canonical one.
 _polish_jit = jax.jit(lambda params, boards, shapelets, max_steps: canonical_board(
-    polish_tables(params, boards, shapelets, max_steps)), static_argnums=3)
+    polish_tables(params, boards, shapelets, max_steps=max_steps)), static_argnums=3)
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
