@@ -176,7 +176,7 @@ def test_sweep_resumes_after_a_kill_without_recomputing(tmp_path):
 
 
 def test_cli_map_end_to_end_small(tmp_path):
-    """The main job on a 2 x 2 x 4 grid of a two-table arena: files and their fields."""
+    """The main job on a 3 x 3 x 4 grid of a two-table arena: files and their fields."""
     arena = random_arena(1, 2, width=20, height=20)
     (tmp_path / "arena.json").write_text(json.dumps(arena.to_json()))
     from tactile_bb.mapping import run_mapping
