@@ -223,6 +223,13 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
     rng = np.random.default_rng(seed)
     reach = math.hypot(*table_size) / 2 + leg_width + margin
     extent = (table_size[0] + leg_width + gap, table_size[1] + leg_width + gap)
+    # Disjoint extents, each within its centre's box grown by its half-diagonal: more
+    # area than that box holds is impossible, said at once (rejection took 20 s to say it).
+    grow = math.hypot(*extent)
+    room = max(width - 2 * reach + grow, 0.0) * max(height - 2 * reach + grow, 0.0)
+    if num_tables * extent[0] * extent[1] > room:
+        raise ValueError(f"could not place {num_tables} tables in a {width} x {height} arena: their extents "
+                         f"({extent[0]:g} x {extent[1]:g} dm each, gaps included) need more area than it has")
     # Sequential rejection can paint itself into a corner: start afresh a few times.
     for _attempt in range(50):
         tables: list[tuple[float, float, float]] = []
