@@ -24,8 +24,9 @@ ACCELERATOR_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", 
 def use_quick_cpu_compilation(level: int = 1) -> bool:
     """Compile CPU programs at LLVM optimisation ``level`` (XLA's default is 2).
 
-    Level 1 compiles the sampler's programs about a quarter to 40 % faster on a 2-core
-    CPU, and they run as fast (benchmarks/NOTES.md); level 0 compiles in half the time
+    On a 2-core CPU level 1 cut XLA's compile of a first per-pose map by about 14 % and
+    of a small sampler program by up to 40 %, and they ran as fast (the README's speed
+    section); the fused map's did not change. Level 0 compiles in half the time
     but runs three times slower. Sets ``XLA_FLAGS``, so it must run before JAX starts
     its backends. Changes nothing where the flag is already set (the user's choice
     stands) or an accelerator plugin is installed (the flag would reach its compiler

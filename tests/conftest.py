@@ -21,6 +21,8 @@ import jax  # noqa: E402
 import jax.monitoring  # noqa: E402
 import pytest  # noqa: E402
 
+from tactile_bb.mapping.stages import COMPILE_EVENTS  # noqa: E402
+
 # References are compared in float64 throughout the suite.
 jax.config.update("jax_enable_x64", True)
 
@@ -31,8 +33,6 @@ _compiling = [0.0, 0]  # seconds this process spent tracing, lowering and compil
 
 
 def _on_duration(event: str, duration: float, **_) -> None:
-    from tactile_bb.mapping.stages import COMPILE_EVENTS
-
     if event in COMPILE_EVENTS:
         _compiling[0] += duration
         _compiling[1] += event == COMPILE_EVENTS[-1]

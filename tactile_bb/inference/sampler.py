@@ -165,21 +165,22 @@ def _anneal(key, problem, board, schedule, num_chains: int, config, record_trace
     T = schedule.shape[0]
     move_keys = jax.random.split(jax.random.fold_in(key, 1) if move_key is None else move_key, T)
 
+    def record(states):
+        return (states.log_joint, states.board.num_tables) if record_trace else None
+
     def step(carry, inputs):
         states, stats = carry
         t, beta, k, k_move = inputs
         betas = jnp.full((num_chains,), beta, states.log_joint.dtype)
         states, info = blackboard_step(k, states, problem, betas, config, move_key=k_move)
         states = _maintain(t, states, problem, config, 1)
-        if not record_trace:
-            return (states, _accumulate(stats, info)), None
-        return (states, _accumulate(stats, info)), (states.log_joint, states.board.num_tables)
+        return (states, _accumulate(stats, info)), record(states)
 
     def body(carry, inputs):
         if num_steps is None:
             return step(carry, inputs)
         # A padding step passes the chains through; its trace entries are dropped later.
-        skip = lambda carry, inputs: (carry, jax.tree.map(jnp.zeros_like, jax.eval_shape(step, carry, inputs)[1]))
+        skip = lambda carry, inputs: (carry, record(carry[0]))
         return jax.lax.cond(inputs[0] < num_steps, step, skip, carry, inputs)
 
     (states, stats), traces = jax.lax.scan(
