@@ -226,7 +226,7 @@ def bench_time_to_map(quick):
     params = tbb.ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
                                    leg_width=arena.leg_width)
     poses = pose_grid(arena, *settings.grid)
-    xy, theta, mask, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    xy, theta, mask, _, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
     dtype = jnp.zeros(()).dtype
     shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
     domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
@@ -378,7 +378,7 @@ def bench_compile(quick):
     # Contacts first: simulating the shapelets below compiles that stage.
     rows = timed_stage("contacts", lambda: jax.jit(whisker_contacts, static_argnums=0).lower(
         Robot(), jnp.asarray(poses), legs, arena.leg_width, walls))
-    xy, theta, mask, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    xy, theta, mask, _, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
     dtype = jnp.zeros(()).dtype
     shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
     domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)

@@ -11,12 +11,15 @@ report, as on the robot:
 - surface orientation: the robot whisking against a wall at the contact surface's
   angle to its heading (the paper's orientation scenario; angles binned to
   ``angle_bin_deg`` for the physics, fresh sensor noise per contact), read by the
-  angle regression fitted on an orientation dataset.
+  angle posterior fitted on an orientation dataset's runs that detected a contact.
 
 The calibration's held-out errors (cross-validated radial errors; orientation
 errors of left-out runs and of walls half-way between the calibration angles) are
-the sigma_r and sigma_theta handed to the mapping model. Lengths: m in the physics,
-mm in the classifiers, dm in mapping.
+the sigma_r and sigma_theta handed to the mapping model. Each report also carries
+its own spreads: its whisker's radial error, and its angle posterior's standard
+deviation, scaled so that the calibration's held-out errors have unit RMS in those
+units (a contact whose wall run detected nothing gets the flat prior's spread).
+Lengths: m in the physics, mm in the classifiers, dm in mapping.
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from tactile_bb.sensing.orientation import (AngleRegression, fit_angle_regression, leave_one_run_out, predict_angle,
-                                            prepare_windows)
+from tactile_bb.sensing.orientation import (AnglePosterior, fit_angle_posterior, leave_one_run_out,
+                                            predict_angle_posterior, prepare_windows)
 from tactile_bb.sensing.radial import (contact_features, cross_validated_errors, fit_linear, ours_design,
                                        preprocess_counts, standard_error)
 from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, body_whisk_runs, sweep_runs
@@ -71,17 +74,21 @@ class PhysicalSensorSettings:
 @dataclass(frozen=True)
 class PhysicalSensor:
     """A calibrated sensor: per-whisker radial coefficients ``[W, F]`` (mm from the
-    tip), the angle regression fitted on wall runs at ``angles_deg``, and the
-    calibration's held-out errors (RMS)."""
+    tip), the angle posterior fitted on wall runs at ``angles_deg``, and the
+    calibration's held-out errors (RMS): overall, the radial per whisker
+    ``[W]``, and the factor that turns a posterior standard deviation into a spread
+    matching the held-out angle errors."""
 
     spec: WhiskerSpec
     robot: PhysicalRobot
     settings: PhysicalSensorSettings
     radial_coef: np.ndarray
-    orientation_model: AngleRegression
+    orientation_model: AnglePosterior
     angles_deg: np.ndarray
     radial_se_mm: float
     orientation_se_deg: float
+    radial_se_mm_per_whisker: np.ndarray
+    orientation_sd_scale: float
 
     @property
     def sigma_r(self) -> float:
@@ -96,6 +103,8 @@ class PhysicalSensor:
     def summary(self) -> dict:
         return dict(radial_se_mm=self.radial_se_mm, orientation_se_deg=self.orientation_se_deg,
                     sigma_r_dm=self.sigma_r, sigma_theta_rad=self.sigma_theta, whiskers=self.robot.num_whiskers,
+                    radial_se_mm_per_whisker=self.radial_se_mm_per_whisker.tolist(),
+                    orientation_sd_scale=self.orientation_sd_scale,
                     calibration_angles_deg=self.angles_deg.tolist())
 
 
@@ -123,27 +132,38 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
     walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats,
                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
-    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"])["regression"]
-    model = fit_angle_regression(windows, walls["angle_deg"])
+    contact = walls["onset"] >= 0  # a run that touched nothing holds no signature of its angle
+    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"], contact)["posterior"][contact]
+    model = fit_angle_posterior(windows[contact], walls["angle_deg"][contact])
     # Contacts meet walls at any angle: validate half-way between the calibration angles too.
     between = tuple(np.asarray(angles[:-1]) + settings.orientation_step_deg / 2)
     checks = orientation_dataset(seed + 2, spec, robot, between, 1, noise_counts=settings.noise_counts,
                                  behaviour=settings.behaviour)
     check_windows = prepare_windows(checks["counts"], checks["onset"], FULL_SCALE_RAD, spec.sample_rate)
-    off_grid = predict_angle(model, check_windows) - checks["angle_deg"]
+    touched = checks["onset"] >= 0
+    reading, spread = predict_angle_posterior(model, check_windows)
+    off_grid = (reading - checks["angle_deg"])[touched]
     angle_errors = np.concatenate([on_grid, off_grid])
+    # The posterior's spread is tempered, not calibrated: scale it so that the walls
+    # between the calibration angles (data the fit never saw) have unit RMS z-scores.
+    z = off_grid / np.maximum(spread[touched], model.grid_deg[1] - model.grid_deg[0])
+    sd_scale = float(np.sqrt(np.mean(np.square(z)))) if z.size else 1.0
+    per_whisker = np.array([standard_error(errors[whisker == w]) for w in range(robot.num_whiskers)])
     return PhysicalSensor(spec, robot, settings, np.asarray(fit.coef), model, np.asarray(angles),
-                          standard_error(errors), float(np.sqrt(np.mean(np.square(angle_errors)))))
+                          standard_error(errors), float(np.sqrt(np.mean(np.square(angle_errors)))), per_whisker,
+                          sd_scale)
 
 
 def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, radial, normal, direction,
-                     whisker_angles) -> tuple[np.ndarray, np.ndarray]:
+                     whisker_angles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Reports of the contacts ``touched [P, W]`` (geometric truth: ``radial`` in dm from
     the base, outward ``normal`` and whisker ``direction`` in rad, world frame; the
     mapping robot's ``whisker_angles [W]``) through physics and the classifiers.
 
-    Returns the reported radial distance (dm) and surface normal (rad), ``[P, W]``;
-    untouched entries are copied from the inputs."""
+    Returns the reported radial distance (dm) and surface normal (rad), ``[P, W]``,
+    untouched entries copied from the inputs, and each report's own spreads
+    ``[P, W, 2]`` (sigma_r dm, sigma_theta rad; the sensor's overall ones where
+    untouched)."""
     touched, radial, normal, direction = (np.asarray(a) for a in (touched, radial, normal, direction))
     if len(whisker_angles) != sensor.robot.num_whiskers:
         raise ValueError(f"whisker_angles: the sensor was calibrated for {sensor.robot.num_whiskers} whiskers, "
@@ -151,6 +171,9 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
     spec = sensor.spec
     free_mm = 1e3 * (spec.total_length - spec.follicle_length)
     radial_out, normal_out = radial.astype(float).copy(), normal.astype(float).copy()
+    spread = np.empty(touched.shape + (2,))
+    spread[..., 0] = np.asarray(sensor.radial_se_mm_per_whisker)[None, :] / 100.0
+    spread[..., 1] = sensor.sigma_theta
     # Radial: each whisker's contacts swept against a post at their arc length.
     for w in range(touched.shape[1]):
         rows = np.flatnonzero(touched[:, w])
@@ -177,6 +200,12 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
                               speeds, WALL, "c", rng, sensor.settings.noise_counts)
         counts = read_sensor(rng, rec.deflection[which], noise_counts=sensor.settings.noise_counts)
         windows = prepare_windows(counts, rec.onset[which], FULL_SCALE_RAD, spec.sample_rate)
-        estimate = np.clip(predict_angle(sensor.orientation_model, windows), *ANGLE_RANGE)
+        model = sensor.orientation_model
+        estimate, sd = predict_angle_posterior(model, windows)
+        estimate = np.clip(estimate, *ANGLE_RANGE)
+        resolution = float(model.grid_deg[1] - model.grid_deg[0])
+        sd = np.where(rec.onset[which] >= 0, np.maximum(sensor.orientation_sd_scale * sd, resolution),
+                      model.prior_sd_deg)
         normal_out[pose_idx, w_idx] = np.angle(np.exp(1j * (heading + np.radians(estimate) + np.pi / 2)))
-    return radial_out, normal_out
+        spread[pose_idx, w_idx, 1] = np.radians(sd)
+    return radial_out, normal_out, spread

@@ -23,17 +23,19 @@ PARAMS = ModelParams.paper()
 DOMAIN = np.array([-3.0, 9.0, -3.0, 9.0])
 
 
-def _scene(free_segments=()):
+def _scene(free_segments=(), spreads=False):
     """A wall at y = 0 felt at sixteen points over 4.5 dm, and two reports on one side of
-    a leg at (5, 5)."""
+    a leg at (5, 5). With ``spreads`` each report carries its own (sigma_r, sigma_theta)
+    and the model weighs a leg's four sides softly."""
     wall_x = np.linspace(-1.5, 3.0, 16)
     xy = np.concatenate([np.stack([wall_x, np.zeros(16)], -1), [[4.95, 5.25], [5.1, 5.25]]])
     theta = np.concatenate([np.full(16, math.pi / 2), [math.pi / 2, math.pi / 2]])
     start = np.asarray([s[0] for s in free_segments], float).reshape(-1, 2)
     end = np.asarray([s[1] for s in free_segments], float).reshape(-1, 2)
     free = rasterise_free_space(start, end, DOMAIN)
-    model = ArenaModel(PARAMS)
-    data, overflow = arena_data(xy, theta, np.ones(len(theta), bool), free, DOMAIN, model.cell)
+    model = ArenaModel(PARAMS, side_rule="soft") if spreads else ArenaModel(PARAMS)
+    sigma = np.stack([np.linspace(0.1, 0.4, len(theta)), np.linspace(0.3, 0.05, len(theta))], -1) if spreads else None
+    data, overflow = arena_data(xy, theta, np.ones(len(theta), bool), free, DOMAIN, model.cell, sigma=sigma)
     assert overflow == 0
     return model, data
 
@@ -79,8 +81,9 @@ def _recomputed(model, data, after, sums, change):
             local_sums, updated)
 
 
-def test_local_deltas_match_the_full_log_joint():
-    model, data = _scene(SWEPT[:6])
+@pytest.mark.parametrize("spreads", [False, True], ids=["model_spreads", "report_spreads"])
+def test_local_deltas_match_the_full_log_joint(spreads):
+    model, data = _scene(SWEPT[:6], spreads)
     rng = np.random.default_rng(0)
     arena = ArenaBoard.empty(4, 8, 8, PARAMS)
     board = set_table(arena.board, 0, TableRow(jnp.array([4.0, 3.0, 0.1]), PARAMS.table_size, jnp.zeros(()), jnp.asarray(True)))

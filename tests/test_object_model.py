@@ -208,3 +208,58 @@ def test_bad_params_raise_value_errors():
     with pytest.raises(ValueError, match="eps_a"):
         tbb.ModelParams.paper(eps_a=0.0)
     assert float(tbb.ModelParams.paper().replace(sigma_r=0.5).sigma_r) == 0.5
+
+
+def _with_spreads(shapelets, rng, scale=(0.05, 0.6), angle=(0.03, 0.5)):
+    sigma = np.stack([rng.uniform(*scale, shapelets.theta.shape), rng.uniform(*angle, shapelets.theta.shape)], -1)
+    return eqx.tree_at(lambda s: s.sigma, shapelets, jnp.asarray(sigma), is_leaf=lambda x: x is None)
+
+
+def test_per_report_spreads_match_the_reference_and_the_models_own():
+    """Reports that carry their own (sigma_r, sigma_theta): the log-joint agrees with
+    the loop reference; reports that carry the model's spreads score as reports
+    without any."""
+    rng = np.random.default_rng(11)
+    cases = [(b, _with_spreads(s, rng)) for b, s in scenes(30, seed=7, max_tables=6, max_legs=24, extent=8.0)]
+    boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in cases])
+    shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in cases])
+    got = np.asarray(tbb.evaluate_log_joint(P, boards, shapelets))
+    np.testing.assert_allclose(got, [reference_log_joint(P, b, s) for b, s in cases], rtol=1e-9, atol=0)
+    plain = eqx.tree_at(lambda s: s.sigma, shapelets, None)
+    own = eqx.tree_at(lambda s: s.sigma, shapelets, jnp.broadcast_to(jnp.array([P.sigma_r, P.sigma_theta]),
+                                                                        shapelets.sigma.shape))
+    np.testing.assert_allclose(tbb.evaluate_log_joint(P, boards, own), tbb.evaluate_log_joint(P, boards, plain),
+                               rtol=1e-12)
+    assert np.ptp(got - np.asarray(tbb.evaluate_log_joint(P, boards, plain))) > 1  # the spreads matter
+
+
+def test_a_vaguer_report_pulls_a_legs_heading_less():
+    """One leg, two reports on its east face whose normals disagree by +-a: with equal
+    spreads the best heading lies between them; when the second is three times
+    vaguer in angle, the best heading lies at the first's weighted share, 0.8 a for
+    the angle terms alone (the face's small shift with the heading moves it little)."""
+    a = 0.12
+    board = tbb.Board.empty(1, 2)
+    board = set_leg(board, 0, LegRow(jnp.array([0.0, 0.0, 0.0]), jnp.asarray(P.leg_width), jnp.asarray(0.0),
+                                     jnp.asarray(-1), jnp.asarray(-1), jnp.asarray(True)))
+    half = float(P.leg_width) / 2
+    shapelets = tbb.Shapelets.from_arrays([[half, 0.05], [half, -0.05]], [a, -a])
+    headings = jnp.linspace(-0.3, 0.3, 1201)
+    at = jax.jit(jax.vmap(lambda h, s: log_joint(P, eqx.tree_at(lambda b: b.leg_pose, board,
+                                                                   board.leg_pose.at[0, 2].set(h)), s),
+                          in_axes=(0, None)))
+
+    def best(spread_theta):
+        sigma = np.array([[float(P.sigma_r), float(P.sigma_theta)], [float(P.sigma_r), spread_theta]])
+        s = tbb.Shapelets.from_arrays(shapelets.xy, shapelets.theta, sigma=sigma)
+        return float(headings[jnp.argmax(at(headings, s))])
+
+    assert abs(best(float(P.sigma_theta))) < 0.01
+    assert best(3 * float(P.sigma_theta)) == pytest.approx(0.8 * a, abs=0.01)
+
+
+def test_bad_report_spreads_are_named():
+    with pytest.raises(ValueError, match=r"shapelets\[1\].sigma"):
+        tbb.Shapelets.from_arrays([[0, 0], [1, 1]], [0, 0], sigma=[[0.1, 0.1], [0.0, 0.1]])
+    with pytest.raises(ValueError, match="sigma must have shape"):
+        tbb.Shapelets.from_arrays([[0, 0]], [0], sigma=[0.1, 0.1])

@@ -29,14 +29,20 @@ def test_reports_scatter_as_the_calibration_says(sensor):
     heading = direction - np.asarray(ROBOT.whisker_angles)
     wall_angle = np.radians(rng.uniform(30.0, 150.0, size=(n, 6)))
     normal = heading + wall_angle + math.pi / 2
-    r_hat, n_hat = physical_reports(rng, sensor, touched, radial, normal, direction, ROBOT.whisker_angles)
+    r_hat, n_hat, spread = physical_reports(rng, sensor, touched, radial, normal, direction, ROBOT.whisker_angles)
     radial_rms_mm = 100 * np.sqrt(np.mean((r_hat - radial) ** 2))
-    angle_rms_deg = np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * (n_hat - normal))) ** 2)))
+    angle_error = np.angle(np.exp(1j * (n_hat - normal)))
+    angle_rms_deg = np.degrees(np.sqrt(np.mean(angle_error**2)))
     assert radial_rms_mm < 3 * sensor.radial_se_mm, (radial_rms_mm, sensor.radial_se_mm)
     assert angle_rms_deg < 3 * sensor.orientation_se_deg, (angle_rms_deg, sensor.orientation_se_deg)
+    # Each report's own spreads: positive, and its angle errors within them as the
+    # overall errors are within the overall spread (RMS z-score below 3).
+    assert spread.shape == touched.shape + (2,) and np.all(spread > 0)
+    np.testing.assert_allclose(spread[..., 0], np.broadcast_to(sensor.radial_se_mm_per_whisker / 100, touched.shape))
+    assert np.sqrt(np.mean((angle_error / spread[..., 1]) ** 2)) < 3
     # Untouched entries pass through unchanged.
     untouched = np.zeros_like(touched)
-    same_r, same_n = physical_reports(rng, sensor, untouched, radial, normal, direction, ROBOT.whisker_angles)
+    same_r, same_n, _ = physical_reports(rng, sensor, untouched, radial, normal, direction, ROBOT.whisker_angles)
     np.testing.assert_array_equal(same_r, radial)
     np.testing.assert_array_equal(same_n, normal)
 

@@ -9,8 +9,9 @@ import pytest
 from scipy import signal
 
 from tactile_bb import cli
-from tactile_bb.sensing.orientation import (classify_interpolated, classify_paper, fit_angle_regression, leave_one_run_out,
-                                            predict_angle, prepare_windows, template_errors)
+from tactile_bb.sensing.orientation import (classify_interpolated, classify_paper, fit_angle_posterior, fit_angle_regression,
+                                            leave_one_run_out, predict_angle, predict_angle_posterior, prepare_windows,
+                                            template_errors)
 from tactile_bb.sensing.preprocess import butter_lowpass, filtfilt, moving_average, smooth
 from tactile_bb.sensing.radial import cross_validated_errors, fit_linear, paper_design, preprocess_counts
 from tactile_bb.sensing.report import calibration_posterior
@@ -101,6 +102,31 @@ def test_angle_regression_recovers_angles_between_its_training_angles():
         fit_angle_regression(make(train), train, ridge=-1.0)
 
 
+def test_angle_posterior_recovers_angles_between_its_training_angles_and_knows_its_spread():
+    """Windows linear in the angle plus noise, four runs at 20, 40, ... 160: the
+    posterior mean recovers angles in between, and a noisier window gets a wider
+    posterior. The features' noise (0.5 % of a run's peak per sample, averaged over
+    400 samples) moves a reading by well under a degree; 2 degrees is the bound."""
+    rng = np.random.default_rng(6)
+    direction = np.abs(rng.standard_normal((400, 8))) + 0.1
+    make = lambda angles, noise: jnp.asarray(np.asarray(angles, float)[:, None, None] * direction[None]
+                                             * (1 + noise * rng.standard_normal((len(angles), 400, 8))))
+    train = np.repeat(np.arange(20, 161, 20, dtype=float), 4)
+    model = fit_angle_posterior(make(train, 0.005), train)
+    test = np.array([30.0, 75.0, 150.0])
+    mean, sd = predict_angle_posterior(model, make(test, 0.005))
+    np.testing.assert_allclose(mean, test, atol=2.0)
+    assert np.all(sd > 0)
+    _, vague = predict_angle_posterior(model, make(test, 0.2))
+    assert np.all(vague > sd)
+    with pytest.raises(ValueError, match="shrinkage"):
+        fit_angle_posterior(make(train, 0.005), train, shrinkage=2.0)
+    with pytest.raises(ValueError, match="distinct angles"):
+        fit_angle_posterior(make(train[:8], 0.005), train[:8], degree=3)
+    with pytest.raises(ValueError, match="windows must be"):
+        predict_angle_posterior(model, jnp.zeros((2, 400, 6)))
+
+
 def test_bad_signals_get_clear_errors():
     good = np.zeros((2, 500, 2))
     with pytest.raises(ValueError, match="NaN"):
@@ -139,4 +165,6 @@ def test_sensing_report_cli_writes_both_methods(tmp_path, capsys):
     for method in ("paper", "ours"):
         assert set(report[method]["radial_se_mm"]) == {"1", "2", "3", "4", "combined"}
         assert np.isfinite(report[method]["orientation_mean_deg"]) and report[method]["orientation_se_deg"] >= 0
+        assert report[method]["orientation_contact_se_deg"] >= 0
+    assert 0 <= report["orientation_runs_without_contact"] <= report["orientation_runs"] == 12
     assert "published" in capsys.readouterr().out

@@ -44,7 +44,7 @@ from tactile_bb.inference import proposals as Q
 from tactile_bb.models import (
     Board, LegRow, Shapelets, TableRow, delta_leg, delta_table, leg_row, log_joint, shapelet_cause_sums, table_row,
 )
-from tactile_bb.models.logjoint import leg_shapelet_log_terms
+from tactile_bb.models.logjoint import leg_shapelet_log_terms, report_spreads
 from tactile_bb.params import ModelParams
 
 MOVES = ("leg_birth_death", "child_birth_death", "table_birth_death", "reparent", "leg_walk", "table_walk")
@@ -163,7 +163,7 @@ class MoveInfo(eqx.Module):
 def leg_links(problem: Problem, config: "SamplerConfig", leg: LegRow) -> Bool[Array, ""]:
     """Whether ``leg`` explains some shapelet within ``Delta_LS < link_delta``."""
     terms = leg_shapelet_log_terms(problem.params, problem.shapelets, leg)
-    close = (jnp.log(problem.params.alpha_S) - terms) < config.link_delta
+    close = (report_spreads(problem.params, problem.shapelets.sigma)[2] - terms) < config.link_delta
     return leg.active & jnp.any(close & problem.shapelets.mask)
 
 

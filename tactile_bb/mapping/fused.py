@@ -252,7 +252,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     k_fused = jax.random.fold_in(key, 3)
     poses = pose_grid(arena, *settings.grid)
     stages.begin("contacts")
-    xy, theta, contacts = simulate_reports(k_sense, arena, poses, noise, robot, sensor)
+    xy, theta, contacts, sigma = simulate_reports(k_sense, arena, poses, noise, robot, sensor)
     touched = np.asarray(contacts.touched).reshape(-1)
     xy, theta = xy.reshape(-1, 2), theta.reshape(-1)
     domain = arena_domain(poses, robot, arena.table_size)
@@ -262,7 +262,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     # Every whisker of every pose keeps a slot (masked where it touched nothing): the
     # shapes depend on the trajectory alone, so another seed or arena reuses the
     # compiled run.
-    data, grid_overflow = arena_data(xy, theta, touched, free, domain, model.cell)
+    data, grid_overflow = arena_data(xy, theta, touched, free, domain, model.cell, sigma=sigma)
     obj = np.asarray(contacts.obj).reshape(-1)[touched]
     xy, theta = xy[touched], theta[touched]
     label = f"inference ({len(theta)} reports, {settings.num_rungs} x {settings.num_chains} chains)"
@@ -362,7 +362,7 @@ class FusedMapper:
         k_sense, _ = jax.random.split(key)
         self.key = jax.random.fold_in(key, 3)
         self.poses = pose_grid(arena, *settings.grid)
-        xy, theta, self.contacts = simulate_reports(k_sense, arena, self.poses, self.noise, robot)
+        xy, theta, self.contacts, _ = simulate_reports(k_sense, arena, self.poses, self.noise, robot)
         self.touched = np.asarray(self.contacts.touched)  # [P, W]
         self.xy, self.theta = xy.reshape(-1, 2), theta.reshape(-1)
         self.domain = arena_domain(self.poses, robot, arena.table_size)

@@ -107,10 +107,10 @@ _noisy_jit = jax.jit(noisy_shapelets)
 
 
 @jax.jit
-def _queues_and_domains(xy, theta, mask, margin):
+def _queues_and_domains(xy, theta, mask, margin, sigma=None):
     dtype = jnp.zeros(()).dtype
     shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype),
-                          jnp.asarray(mask))
+                          jnp.asarray(mask), None if sigma is None else jnp.asarray(sigma, dtype))
     return shapelets, jax.vmap(lambda s: domain_around(s, margin))(shapelets)
 
 
@@ -123,31 +123,35 @@ def _best_boards(states) -> Board:
 
 def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot(),
                      sensor: PhysicalSensor | None = None):
-    """Contacts at every pose and their reports ``(xy [P, W, 2], theta [P, W], contacts)``.
-    Reports carry ``noise``, or with a ``sensor`` come from simulated strain through
-    its classifiers."""
+    """Contacts at every pose and their reports ``(xy [P, W, 2], theta [P, W], contacts,
+    sigma)``. Reports carry ``noise`` (``sigma`` is then ``None``: every report has
+    the model's spreads), or with a ``sensor`` come from simulated strain through its
+    classifiers, each with its own spreads ``sigma [P, W, 2]`` (dm, rad)."""
     legs = jnp.asarray(arena.leg_poses())
     walls = jnp.asarray(np.asarray(arena.walls, float))
     contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs, arena.leg_width, walls)
     if sensor is None:
         xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
+        sigma = None
     else:
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel())
-        radial, theta = physical_reports(rng, sensor, contacts.touched, contacts.radial, contacts.normal,
-                                         contacts.direction, robot.whisker_angles)
+        radial, theta, sigma = physical_reports(rng, sensor, contacts.touched, contacts.radial, contacts.normal,
+                                                contacts.direction, robot.whisker_angles)
         xy, theta = report_shapelets(contacts, radial, theta)
-    return np.asarray(xy), np.asarray(theta), contacts
+    return np.asarray(xy), np.asarray(theta), contacts, sigma
 
 
 def simulate_shapelets(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, robot: Robot = Robot(),
                        sensor: PhysicalSensor | None = None):
     """Contacts at every pose and the shapelet queue each pose sees (``simulate_reports``
-    gathered into each pose's queue of the most recent reports)."""
-    xy, theta, contacts = simulate_reports(key, arena, poses, noise, robot, sensor)
+    gathered into each pose's queue of the most recent reports): ``(xy, theta, mask,
+    obj, contacts, sigma)``, ``sigma`` the queued reports' own spreads or ``None``."""
+    xy, theta, contacts, sigma = simulate_reports(key, arena, poses, noise, robot, sensor)
     touched = np.asarray(contacts.touched)
     idx, mask = queue_indices(touched, QUEUE_LENGTH)
     flat = lambda a: np.asarray(a).reshape((-1,) + np.asarray(a).shape[2:])
-    return flat(xy)[idx], flat(theta)[idx], mask, flat(contacts.obj)[idx], contacts
+    queued = None if sigma is None else flat(sigma)[idx]
+    return flat(xy)[idx], flat(theta)[idx], mask, flat(contacts.obj)[idx], contacts, queued
 
 
 def report_noise(noise, sensor: PhysicalSensor | None) -> NoiseModel:
@@ -203,10 +207,10 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     k_sense, k_infer = jax.random.split(key)
     poses = pose_grid(arena, *settings.grid)
     stages.begin("contacts")
-    xy, theta, mask, obj, _ = simulate_shapelets(k_sense, arena, poses, noise, sensor=sensor)
+    xy, theta, mask, obj, _, sigma = simulate_shapelets(k_sense, arena, poses, noise, sensor=sensor)
     stages.end("contacts")
     stages.begin(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
-    shapelets, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0)
+    shapelets, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0, sigma)
     empty = Board.empty(settings.max_tables, settings.max_legs, params)
     keys = jax.random.split(k_infer, poses.shape[0])
     result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,

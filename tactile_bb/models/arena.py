@@ -46,7 +46,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from tactile_bb.geometry import rects_overlap_trig, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, leg_row
-from tactile_bb.models.logjoint import delta_leg_shapelet, log_joint_terms
+from tactile_bb.models.logjoint import delta_leg_shapelet, log_joint_terms, report_spreads
 from tactile_bb.params import ModelParams
 
 _QUARTER = math.pi / 2
@@ -211,9 +211,10 @@ class ArenaData(eqx.Module):
 
 
 def arena_data(xy, theta, mask, free: FreeSpace, domain, cell: float, capacity: int | None = None,
-               texture=None) -> tuple[ArenaData, int]:
+               texture=None, sigma=None) -> tuple[ArenaData, int]:
     """Every report of a trajectory as the arena board's data: shapelets ``xy [S, 2]``,
-    ``theta [S]`` (``mask`` marks those seen so far), binned over ``domain``. A shapelet
+    ``theta [S]`` (``mask`` marks those seen so far; ``sigma [S, 2]`` the reports'
+    own spreads, if they have them), binned over ``domain``. A shapelet
     that finds no room in its cell is masked out and counted. Returns the data and
     that overflow count."""
     xy, theta, mask = np.asarray(xy, float), np.asarray(theta, float), np.asarray(mask, bool)
@@ -223,7 +224,8 @@ def arena_data(xy, theta, mask, free: FreeSpace, domain, cell: float, capacity: 
     binned[cells[cells >= 0]] = True
     texture = np.zeros_like(theta) if texture is None else np.asarray(texture, float)
     dtype = jnp.zeros(()).dtype
-    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.asarray(texture, dtype), jnp.asarray(binned))
+    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.asarray(texture, dtype), jnp.asarray(binned),
+                          None if sigma is None else jnp.asarray(np.asarray(sigma, float).reshape(-1, 2), dtype))
     order = np.concatenate([np.flatnonzero(binned), np.flatnonzero(~binned)]).astype(np.int32)
     return ArenaData(shapelets, grid, free, jnp.asarray(np.asarray(domain, float), dtype), jnp.asarray(order),
                      jnp.int32(binned.sum())), overflow
@@ -259,11 +261,18 @@ def wall_free_log_factor(model: ArenaModel, free: FreeSpace, pose: Float[Array, 
     return jnp.where(active, -model.free_weight * fraction, 0.0)
 
 
-def leg_shapelet_delta(model: ArenaModel, leg: LegRow, xy, theta, texture) -> Float[Array, "*n"]:
-    """Delta_LS of eq. 12 under the model's side rule, for many shapelets."""
+def _rows(values, index):
+    """``values[index]``, or ``None`` for reports without their own spreads."""
+    return None if values is None else values[index]
+
+
+def leg_shapelet_delta(model: ArenaModel, leg: LegRow, xy, theta, texture, sigma=None) -> Float[Array, "*n"]:
+    """Delta_LS of eq. 12 under the model's side rule, for many shapelets (over the
+    reports' own spreads ``sigma [*n, 2]`` where given)."""
     params = model.params
     if model.side_rule == "nearest":
-        return delta_leg_shapelet(params, leg, xy, theta, texture)
+        return delta_leg_shapelet(params, leg, xy, theta, texture, sigma)
+    sigma_r, sigma_theta, _ = report_spreads(params, sigma)
     c, s = jnp.cos(leg.pose[2]), jnp.sin(leg.pose[2])
     dx, dy = xy[..., 0] - leg.pose[0], xy[..., 1] - leg.pose[1]
     px, py = c * dx + s * dy, c * dy - s * dx
@@ -272,19 +281,19 @@ def leg_shapelet_delta(model: ArenaModel, leg: LegRow, xy, theta, texture) -> Fl
     for m, (u, v) in enumerate(((px, py), (py, -px), (-px, -py), (-py, px))):  # side m's normal and tangent
         r2 = (u - half) ** 2 + jnp.maximum(jnp.abs(v) - half, 0.0) ** 2
         angle = wrap_angle(theta - leg.pose[2] - m * _QUARTER)
-        terms.append(r2 / params.sigma_r**2 + (angle / params.sigma_theta) ** 2)
+        terms.append(r2 / sigma_r**2 + (angle / sigma_theta) ** 2)
     return -jax.nn.logsumexp(-jnp.stack(terms), 0) + ((leg.texture - texture) / params.sigma_tau) ** 2
 
 
-def leg_shapelet_log_terms(model: ArenaModel, leg: LegRow, xy, theta, texture, mask) -> Float[Array, "*n"]:
+def leg_shapelet_log_terms(model: ArenaModel, leg: LegRow, xy, theta, texture, mask, sigma=None) -> Float[Array, "*n"]:
     """``log(alpha_S) - Delta_LS`` per shapelet; -inf where the leg is inactive, the
     shapelet masked, or beyond ``cut_radius`` of the leg's centre."""
-    delta = leg_shapelet_delta(model, leg, xy, theta, texture)
+    delta = leg_shapelet_delta(model, leg, xy, theta, texture, sigma)
     near = (xy[..., 0] - leg.pose[0]) ** 2 + (xy[..., 1] - leg.pose[1]) ** 2 < model.cut_radius**2
-    return jnp.where(leg.active & mask & near, jnp.log(model.params.alpha_S) - delta, -jnp.inf)
+    return jnp.where(leg.active & mask & near, report_spreads(model.params, sigma)[2] - delta, -jnp.inf)
 
 
-def wall_shapelet_log_terms(model: ArenaModel, pose, active, xy, theta, mask) -> Float[Array, "*n"]:
+def wall_shapelet_log_terms(model: ArenaModel, pose, active, xy, theta, mask, sigma=None) -> Float[Array, "*n"]:
     """``log(alpha_S) - Delta_WS`` per shapelet whose foot lies on the piece (and
     within ``wall_reach`` of it); -inf otherwise."""
     params = model.params
@@ -292,8 +301,9 @@ def wall_shapelet_log_terms(model: ArenaModel, pose, active, xy, theta, mask) ->
     dx, dy = xy[..., 0] - pose[0], xy[..., 1] - pose[1]
     normal, along = nx * dx + ny * dy, nx * dy - ny * dx
     on = (jnp.abs(along) <= model.wall_length / 2) & (jnp.abs(normal) <= model.wall_reach)
-    delta = (normal / params.sigma_r) ** 2 + (wrap_angle(theta - pose[2]) / params.sigma_theta) ** 2
-    return jnp.where(active & mask & on & model.walls, jnp.log(params.alpha_S) - delta, -jnp.inf)
+    sigma_r, sigma_theta, log_alpha = report_spreads(params, sigma)
+    delta = (normal / sigma_r) ** 2 + (wrap_angle(theta - pose[2]) / sigma_theta) ** 2
+    return jnp.where(active & mask & on & model.walls, log_alpha - delta, -jnp.inf)
 
 
 def wall_overlap_counts(model: ArenaModel, wall_pose, wall_active, pose, active, exclude) -> Int[Array, ""]:
@@ -378,8 +388,8 @@ def _all_terms(model: ArenaModel, arena: ArenaBoard, shapelets: Shapelets) -> Fl
     board = arena.board
     legs = jax.vmap(lambda j: leg_row(board, j))(jnp.arange(board.max_legs))
     sh = shapelets
-    leg_terms = jax.vmap(lambda leg: leg_shapelet_log_terms(model, leg, sh.xy, sh.theta, sh.texture, sh.mask))(legs)
-    wall_terms = jax.vmap(lambda p, a: wall_shapelet_log_terms(model, p, a, sh.xy, sh.theta, sh.mask))(
+    leg_terms = jax.vmap(lambda leg: leg_shapelet_log_terms(model, leg, sh.xy, sh.theta, sh.texture, sh.mask, sh.sigma))(legs)
+    wall_terms = jax.vmap(lambda p, a: wall_shapelet_log_terms(model, p, a, sh.xy, sh.theta, sh.mask, sh.sigma))(
         arena.wall_pose, arena.wall_active)
     return jnp.concatenate([leg_terms, wall_terms], 0)
 
@@ -403,11 +413,13 @@ def local_cause_sums(model: ArenaModel, arena: ArenaBoard, data: ArenaData) -> F
     def leg_part(j):
         leg = leg_row(board, j)
         index, safe, valid = block_of(leg.pose[:2])
-        return index, jnp.exp(leg_shapelet_log_terms(model, leg, sh.xy[safe], sh.theta[safe], sh.texture[safe], valid))
+        return index, jnp.exp(leg_shapelet_log_terms(model, leg, sh.xy[safe], sh.theta[safe], sh.texture[safe], valid,
+                                                     _rows(sh.sigma, safe)))
 
     def wall_part(pose, active):
         index, safe, valid = block_of(pose[:2])
-        return index, jnp.exp(wall_shapelet_log_terms(model, pose, active, sh.xy[safe], sh.theta[safe], valid))
+        return index, jnp.exp(wall_shapelet_log_terms(model, pose, active, sh.xy[safe], sh.theta[safe], valid,
+                                                      _rows(sh.sigma, safe)))
 
     leg_index, leg_value = jax.vmap(leg_part)(jnp.arange(board.max_legs))
     wall_index, wall_value = jax.vmap(wall_part)(arena.wall_pose, arena.wall_active)
@@ -496,9 +508,9 @@ def delta_leg_local(model: ArenaModel, data: ArenaData, board: Board, cause_sums
     centre, gap2 = block_centre(old.pose, old.active, new.pose, new.active)
     index, safe, valid = block_shapelets(data, centre)
     sh = data.shapelets
-    xy, theta, texture = sh.xy[safe], sh.theta[safe], sh.texture[safe]
-    old_terms = leg_shapelet_log_terms(model, old, xy, theta, texture, valid)
-    new_terms = leg_shapelet_log_terms(model, new, xy, theta, texture, valid)
+    xy, theta, texture, sigma = sh.xy[safe], sh.theta[safe], sh.texture[safe], _rows(sh.sigma, safe)
+    old_terms = leg_shapelet_log_terms(model, old, xy, theta, texture, valid, sigma)
+    new_terms = leg_shapelet_log_terms(model, new, xy, theta, texture, valid, sigma)
     d_sh, sums = delta_shapelets(model.params, cause_sums, index, valid, old_terms, new_terms)
     d_free = (leg_free_log_factor(model, data.free, new.pose, new.width, new.active)
               - leg_free_log_factor(model, data.free, old.pose, old.width, old.active))
@@ -514,8 +526,9 @@ def leg_links_local(model: ArenaModel, data: ArenaData, leg: LegRow, link_delta:
     """Whether ``leg`` explains some shapelet within ``Delta_LS < link_delta``."""
     _, safe, valid = block_shapelets(data, leg.pose[:2])
     sh = data.shapelets
-    terms = leg_shapelet_log_terms(model, leg, sh.xy[safe], sh.theta[safe], sh.texture[safe], valid)
-    return leg.active & jnp.any((jnp.log(model.params.alpha_S) - terms) < link_delta)
+    sigma = _rows(sh.sigma, safe)
+    terms = leg_shapelet_log_terms(model, leg, sh.xy[safe], sh.theta[safe], sh.texture[safe], valid, sigma)
+    return leg.active & jnp.any((report_spreads(model.params, sigma)[2] - terms) < link_delta)
 
 
 def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, cause_sums, w, new_pose, new_active,
@@ -529,9 +542,9 @@ def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, caus
     old_pose, old_active = arena.wall_pose[w], arena.wall_active[w]
     centre, gap2 = block_centre(old_pose, old_active, new_pose, new_active)
     index, safe, valid = block_shapelets(data, centre)
-    xy, theta = data.shapelets.xy[safe], data.shapelets.theta[safe]
-    old_terms = wall_shapelet_log_terms(model, old_pose, old_active, xy, theta, valid)
-    new_terms = wall_shapelet_log_terms(model, new_pose, new_active, xy, theta, valid)
+    xy, theta, sigma = data.shapelets.xy[safe], data.shapelets.theta[safe], _rows(data.shapelets.sigma, safe)
+    old_terms = wall_shapelet_log_terms(model, old_pose, old_active, xy, theta, valid, sigma)
+    new_terms = wall_shapelet_log_terms(model, new_pose, new_active, xy, theta, valid, sigma)
     d_sh, sums = delta_shapelets(params, cause_sums, index, valid, old_terms, new_terms)
     d_prior = wall_log_prior(model, new_active) - wall_log_prior(model, old_active)
     d_overlap = (wall_overlap_counts(model, arena.wall_pose, arena.wall_active, new_pose, new_active, w)
@@ -545,7 +558,7 @@ def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, caus
         + jnp.sum(jax.vmap(lambda p, w, a: leg_wall_conflicts(model, p, w, a, pose[None], active[None]))(
             board.leg_pose, board.leg_width, board.leg_active)))
     d_overlap = d_overlap + (crossing(new_pose, new_active) - crossing(old_pose, old_active)) * jnp.log(params.eps_o)
-    linked = new_active & jnp.any((jnp.log(params.alpha_S) - new_terms) < link_delta)
+    linked = new_active & jnp.any((report_spreads(params, sigma)[2] - new_terms) < link_delta)
     covered = gap2 <= (2 * model.reach) ** 2
     return d_sh + d_prior + d_overlap + d_free, BlockChange(jnp.where(valid, index, -1), sums), covered, linked
 

@@ -164,13 +164,16 @@ class Shapelets(eqx.Module):
     """A masked queue of allocentric contact reports.
 
     ``xy`` in dm, ``theta`` the outward normal of the touched surface (rad, world frame),
-    ``texture`` dimensionless.
+    ``texture`` dimensionless. ``sigma`` (optional): each report's own spreads
+    ``(sigma_r dm, sigma_theta rad)``, which then replace the model's in its
+    likelihood; without it every report has the model's.
     """
 
     xy: Float[Array, "*batch S 2"]
     theta: Float[Array, "*batch S"]
     texture: Float[Array, "*batch S"]
     mask: Bool[Array, "*batch S"]
+    sigma: Float[Array, "*batch S 2"] | None = None
 
     @property
     def capacity(self) -> int:
@@ -190,8 +193,9 @@ class Shapelets(eqx.Module):
         return cls.from_arrays(data[:, :2], data[:, 2], data[:, 3], np.arange(capacity) < len(rows))
 
     @classmethod
-    def from_arrays(cls, xy, theta, texture=None, mask=None) -> "Shapelets":
-        """From arrays ``xy [S, 2]``, ``theta [S]`` (and optional ``texture``, ``mask``)."""
+    def from_arrays(cls, xy, theta, texture=None, mask=None, sigma=None) -> "Shapelets":
+        """From arrays ``xy [S, 2]``, ``theta [S]`` (and optional ``texture``, ``mask``,
+        per-report spreads ``sigma [S, 2]``)."""
         xy = np.asarray(xy, dtype=float)
         theta = np.asarray(theta, dtype=float)
         if xy.ndim != 2 or xy.shape[1] != 2:
@@ -204,6 +208,10 @@ class Shapelets(eqx.Module):
             raise ValueError(f"shapelets texture must have shape {theta.shape}, got {texture.shape}")
         if mask.shape != theta.shape:
             raise ValueError(f"shapelets mask must have shape {theta.shape}, got {mask.shape}")
+        if sigma is not None:
+            sigma = np.asarray(sigma, dtype=float)
+            if sigma.shape != theta.shape + (2,):
+                raise ValueError(f"shapelets sigma must have shape {theta.shape + (2,)}, got {sigma.shape}")
         # Checked in the precision the arrays will have: 1e300 is finite in float64 and
         # infinite in float32.
         dtype = jnp.zeros(()).dtype
@@ -214,7 +222,14 @@ class Shapelets(eqx.Module):
             if np.any(bad):
                 index = int(np.flatnonzero(mask)[np.flatnonzero(bad.reshape(bad.shape[0], -1).any(-1))[0]])
                 raise ValueError(f"shapelets[{index}].{name} must be finite in {dtype} (NaN, inf or too large)")
-        return cls(jnp.asarray(xy), jnp.asarray(theta), jnp.asarray(texture), jnp.asarray(mask))
+        if sigma is not None:
+            sigma = np.asarray(sigma, dtype)
+            bad = ~(np.isfinite(sigma) & (sigma > 0)).all(-1) & mask
+            if np.any(bad):
+                raise ValueError(f"shapelets[{int(np.flatnonzero(bad)[0])}].sigma must be finite and positive, "
+                                 f"got {sigma[np.flatnonzero(bad)[0]].tolist()}")
+            sigma = jnp.asarray(sigma)
+        return cls(jnp.asarray(xy), jnp.asarray(theta), jnp.asarray(texture), jnp.asarray(mask), sigma)
 
 
 def validate_board(board: Board) -> None:
@@ -256,6 +271,12 @@ def validate_shapelets(shapelets: Shapelets) -> None:
     live = np.asarray(shapelets.mask)
     if not (np.all(np.isfinite(xy[live])) and np.all(np.isfinite(th[live]))):
         raise ValueError("shapelets coordinates must be finite (NaN or inf found)")
+    if shapelets.sigma is not None:
+        sigma = np.asarray(shapelets.sigma)
+        if sigma.shape != th.shape + (2,):
+            raise ValueError(f"shapelets sigma must have shape {th.shape + (2,)}, got {sigma.shape}")
+        if not np.all((np.isfinite(sigma) & (sigma > 0))[live]):
+            raise ValueError("shapelets sigma must be finite and positive where the mask is set")
 
 
 class LegRow(eqx.Module):

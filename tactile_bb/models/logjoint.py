@@ -49,14 +49,28 @@ def delta_table_leg(params: ModelParams, table: TableRow, leg: LegRow) -> Float[
     )
 
 
+def report_spreads(params: ModelParams, sigma: Float[Array, "*n 2"] | None):
+    """``(sigma_r, sigma_theta, log alpha_S)`` of shapelets whose own spreads are
+    ``sigma`` (the model's where ``None``). A report's normaliser alpha_S scales as
+    1 / (sigma_r sigma_theta), as the Gaussian's it stands for: a vaguer report is a
+    wider, lower bump, and weighs a leg's pose less."""
+    if sigma is None:
+        return params.sigma_r, params.sigma_theta, jnp.log(params.alpha_S)
+    sigma_r, sigma_theta = sigma[..., 0], sigma[..., 1]
+    log_alpha = jnp.log(params.alpha_S) + jnp.log(params.sigma_r * params.sigma_theta) - jnp.log(sigma_r * sigma_theta)
+    return sigma_r, sigma_theta, log_alpha
+
+
 def delta_leg_shapelet(
-    params: ModelParams, leg: LegRow, xy: Float[Array, "*n 2"], theta: Float[Array, "*n"], texture: Float[Array, "*n"]
+    params: ModelParams, leg: LegRow, xy: Float[Array, "*n 2"], theta: Float[Array, "*n"], texture: Float[Array, "*n"],
+    sigma: Float[Array, "*n 2"] | None = None,
 ) -> Float[Array, "*n"]:
     """Delta_LS of eq. 12 for one or many shapelets: perimeter distance, nearest-side
-    normal angle, texture."""
+    normal angle, texture; over the reports' own spreads ``sigma`` where given."""
+    sigma_r, sigma_theta, _ = report_spreads(params, sigma)
     r, side = square_perimeter_distances(xy[..., 0], xy[..., 1], leg.pose, leg.width)
     angle_error = wrap_angle(theta - leg.pose[2] - side * _QUARTER)
-    return (r / params.sigma_r) ** 2 + (angle_error / params.sigma_theta) ** 2 + ((leg.texture - texture) / params.sigma_tau) ** 2
+    return (r / sigma_r) ** 2 + (angle_error / sigma_theta) ** 2 + ((leg.texture - texture) / params.sigma_tau) ** 2
 
 
 def leg_log_prior(params: ModelParams, board: Board, leg: LegRow) -> Float[Array, ""]:
@@ -70,8 +84,8 @@ def leg_log_prior(params: ModelParams, board: Board, leg: LegRow) -> Float[Array
 
 def leg_shapelet_log_terms(params: ModelParams, shapelets: Shapelets, leg: LegRow) -> Float[Array, " S"]:
     """``log(alpha_S) - Delta_LS`` for every shapelet; -inf where the leg is inactive."""
-    delta = delta_leg_shapelet(params, leg, shapelets.xy, shapelets.theta, shapelets.texture)
-    return jnp.where(leg.active, jnp.log(params.alpha_S) - delta, -jnp.inf)
+    delta = delta_leg_shapelet(params, leg, shapelets.xy, shapelets.theta, shapelets.texture, shapelets.sigma)
+    return jnp.where(leg.active, report_spreads(params, shapelets.sigma)[2] - delta, -jnp.inf)
 
 
 def table_log_terms(params: ModelParams, table: TableRow, corner_counts: Int[Array, "4"]) -> Float[Array, ""]:

@@ -70,6 +70,10 @@ def reference_log_joint(params, board, shapelets) -> float:
     par, cor, la = np.asarray(board.leg_parent), np.asarray(board.leg_corner), np.asarray(board.leg_active, bool)
     sxy, sth, stau, smask = (np.asarray(shapelets.xy, float), np.asarray(shapelets.theta, float),
                              np.asarray(shapelets.texture, float), np.asarray(shapelets.mask, bool))
+    if shapelets.sigma is None:
+        spread = np.broadcast_to([p["sigma_r"], p["sigma_theta"]], sth.shape + (2,))
+    else:
+        spread = np.asarray(shapelets.sigma, float)
     tables = [k for k in range(len(ta)) if ta[k]]
     legs = [j for j in range(len(la)) if la[j]]
     total = 0.0
@@ -100,12 +104,15 @@ def reference_log_joint(params, board, shapelets) -> float:
         if not smask[s]:
             continue
         density = p["c_S"]
+        sigma_r, sigma_theta = spread[s]
+        # A report's normaliser scales as 1 / (sigma_r sigma_theta), as its Gaussian's.
+        alpha_s = p["alpha_S"] * p["sigma_r"] * p["sigma_theta"] / (sigma_r * sigma_theta)
         for j in legs:
             r, m = perimeter_distance(sxy[s, 0], sxy[s, 1], *lp[j], lw[j])
-            delta = (r / p["sigma_r"]) ** 2
-            delta += (_wrap(sth[s] - (lp[j, 2] + m * math.pi / 2)) / p["sigma_theta"]) ** 2
+            delta = (r / sigma_r) ** 2
+            delta += (_wrap(sth[s] - (lp[j, 2] + m * math.pi / 2)) / sigma_theta) ** 2
             delta += ((lt[j] - stau[s]) / p["sigma_tau"]) ** 2
-            density += p["alpha_S"] * math.exp(-delta)
+            density += alpha_s * math.exp(-delta)
         total += math.log(density)
 
     pairs = 0

@@ -6,10 +6,15 @@ error (eq. 3) wins; four-fold leave-one-run-out. Ours keeps the templates but
 interpolates: each window is projected onto the segments between neighbouring
 templates, and the closest segment gives a continuous angle. Or it regresses the
 angle on features of the windows (which whiskers touch, how hard, when), a ridge
-least squares fitted with optimistix.
+least squares fitted with optimistix. Or, the estimator the mapping run uses, it
+inverts a generative model of the features given the angle (`AnglePosterior`): a
+posterior over the angle per window, whose mean is the reading and whose spread is
+that contact's sigma_theta.
 """
 
 from __future__ import annotations
+
+import math
 
 import equinox as eqx
 import jax
@@ -87,6 +92,119 @@ def window_features(windows: Float[Array, "N L C"]) -> Float[Array, "N F"]:
     return jnp.concatenate([jnp.max(magnitude, 1), jnp.mean(windows, 1), centroid], -1)
 
 
+def angle_features(windows: Float[Array, "N L C"], fraction: float = 0.2) -> Float[Array, "N F"]:
+    """`window_features` and, per whisker (channel pairs): when its deflection first
+    exceeds ``fraction`` of the run's largest (fraction of the window; 1 if never),
+    the direction of its peak deflection (cosine, sine), its peak relative to the
+    run's largest, when it peaks, and its mean magnitude (rad). Which whiskers touch,
+    in what order and which way they bend: what carries the wall's angle."""
+    n, length, channels = windows.shape
+    if channels % 2:
+        raise ValueError(f"windows must hold two channels per whisker, got {channels} channels")
+    per_whisker = windows.reshape(n, length, channels // 2, 2)
+    magnitude = jnp.linalg.norm(per_whisker, axis=-1)  # [N, L, W]
+    peak = jnp.max(magnitude, 1)
+    largest = jnp.maximum(jnp.max(peak, 1, keepdims=True), 1e-12)
+    above = magnitude > fraction * largest[:, None, :]
+    onset = jnp.where(jnp.any(above, 1), jnp.argmax(above, 1) / length, 1.0)
+    at_peak = jnp.argmax(magnitude, 1)  # [N, W]
+    vector = jnp.take_along_axis(per_whisker, at_peak[:, None, :, None], 1)[:, 0]  # [N, W, 2]
+    direction = jnp.arctan2(vector[..., 1], vector[..., 0])
+    return jnp.concatenate([window_features(windows), onset, jnp.cos(direction), jnp.sin(direction), peak / largest,
+                            at_peak / length, jnp.mean(magnitude, 1)], -1)
+
+
+class AnglePosterior(eqx.Module):
+    """A generative model of the standardised `angle_features` ``z`` of a wall run at
+    angle ``a``: ``z ~ Student-t_nu(B(a) coef, S)``, with ``B`` the Legendre
+    polynomials up to ``degree`` of ``a`` over the calibration range, ``S`` the
+    residual covariance shrunk towards its diagonal. Inverted on a grid of angles
+    (flat prior over the range), with the likelihood tempered by ``temperature``
+    (the features are fewer independent measurements than their count): the posterior
+    mean is the reading, its standard deviation that contact's sigma_theta (deg)."""
+
+    mean: Float[Array, " F"]
+    scale: Float[Array, " F"]
+    coef: Float[Array, "F D"]
+    precision: Float[Array, "F F"]
+    grid_deg: Float[Array, " G"]
+    range_deg: tuple[float, float] = eqx.field(static=True)
+    nu: float = eqx.field(static=True)
+    temperature: float = eqx.field(static=True)
+
+    @property
+    def prior_sd_deg(self) -> float:
+        """The flat prior's standard deviation: the spread of a reading with no evidence."""
+        return (self.range_deg[1] - self.range_deg[0]) / math.sqrt(12.0)
+
+
+def _legendre_basis(angle_deg, range_deg, degree: int):
+    lo, hi = range_deg
+    x = (2 * jnp.asarray(angle_deg) - lo - hi) / (hi - lo)
+    rows = [jnp.ones_like(x), x]
+    for k in range(1, degree):  # Bonnet's recursion
+        rows.append(((2 * k + 1) * x * rows[k] - k * rows[k - 1]) / (k + 1))
+    return jnp.stack(rows[: degree + 1], -1)
+
+
+def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage: float = 0.3, nu: float = 5.0,
+                        temperature: float = 4.0, resolution_deg: float = 0.5) -> AnglePosterior:
+    """Fit `AnglePosterior` to calibration ``windows [N, L, C]`` at ``angle_deg [N]``:
+    the mean's coefficients by least squares (optimistix, through `fit_linear`, one
+    fit per feature), the covariance from the residuals. The defaults were picked on
+    the seed-0 dataset (degree 2 ... 5, shrinkage 0.1 ... 0.9, temperature 1 ... 100,
+    Gaussian or Student-t) and checked on independent datasets (RESULTS.md).
+    ``degree`` defaults to 3, or one less than the number of distinct angles."""
+    angle_deg = np.asarray(angle_deg, float)
+    distinct = len(np.unique(angle_deg))
+    degree = min(3, distinct - 1) if degree is None else degree
+    if degree < 1 or not 0 <= shrinkage <= 1 or not nu > 0 or not temperature > 0 or not resolution_deg > 0:
+        raise ValueError(f"fit_angle_posterior: need degree >= 1, shrinkage in [0, 1], nu > 0, temperature > 0 and "
+                         f"resolution_deg > 0, got {degree}, {shrinkage}, {nu}, {temperature}, {resolution_deg}")
+    if distinct <= degree:
+        raise ValueError(f"angle_deg: a degree-{degree} mean needs more than {degree} distinct angles, got {distinct}")
+    features = angle_features(jnp.asarray(windows))
+    mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    z = (features - mean) / scale
+    range_deg = (float(angle_deg.min()), float(angle_deg.max()))
+    basis = _legendre_basis(angle_deg, range_deg, degree).astype(z.dtype)  # [N, D]
+    n, f = z.shape
+    fit = fit_linear(jnp.broadcast_to(basis, (f,) + basis.shape), z.T)
+    if not bool(jnp.all(fit.ok)):
+        raise ValueError("the angle posterior's mean fit failed")
+    residual = z - basis @ fit.coef.T
+    covariance = residual.T @ residual / max(n - basis.shape[1], 1)
+    covariance = ((1 - shrinkage) * covariance + shrinkage * jnp.diag(jnp.diag(covariance))
+                  + 1e-3 * jnp.eye(f, dtype=z.dtype))  # the jitter keeps features constant in training usable
+    grid = jnp.arange(range_deg[0], range_deg[1] + resolution_deg / 2, resolution_deg, dtype=z.dtype)
+    return AnglePosterior(mean, scale, fit.coef, jnp.linalg.inv(covariance), grid, range_deg, float(nu),
+                          float(temperature))
+
+
+@eqx.filter_jit
+def _angle_posterior(model: AnglePosterior, windows):
+    z = (angle_features(windows) - model.mean) / model.scale
+    centre = _legendre_basis(model.grid_deg, model.range_deg, model.coef.shape[1] - 1) @ model.coef.T  # [G, F]
+    gap = z[:, None, :] - centre[None]
+    mahalanobis = jnp.einsum("ngf,fh,ngh->ng", gap, model.precision, gap)
+    log_like = -0.5 * (model.nu + z.shape[1]) * jnp.log1p(mahalanobis / model.nu) / model.temperature
+    weight = jax.nn.softmax(log_like, -1)
+    mean = weight @ model.grid_deg
+    sd = jnp.sqrt(jnp.maximum(weight @ model.grid_deg**2 - mean**2, 0.0))
+    return mean, sd
+
+
+def predict_angle_posterior(model: AnglePosterior, windows) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean and standard deviation (degrees) of the wall angle of each of
+    ``windows [N, L, C]``."""
+    windows = jnp.asarray(windows)
+    if windows.ndim != 3 or windows.shape[-1] != model.mean.shape[0] // 6:
+        raise ValueError(f"windows must be [N, L, {model.mean.shape[0] // 6}], got shape {windows.shape}")
+    mean, sd = _angle_posterior(model, windows)
+    return np.asarray(mean), np.asarray(sd)
+
+
 def fit_angle_regression(windows, angle_deg, ridge: float = 0.1) -> AngleRegression:
     """Least squares (optimistix, through `fit_linear`) of the angle on
     `window_features`, with a ridge penalty ``ridge`` per row on every standardised
@@ -114,21 +232,30 @@ def predict_angle(model: AngleRegression, windows) -> np.ndarray:
     return np.asarray(z @ model.coef[:-1] + model.coef[-1])
 
 
-def leave_one_run_out(windows, angle_deg, run) -> dict:
-    """Four-fold protocol: for each run index, templates (their mean per angle) and the
-    angle regression from the other runs, predictions for the held-out one, by the
-    paper's rule, the template interpolation and the regression."""
+ESTIMATORS = ("paper", "interpolated", "regression", "posterior")
+
+
+def leave_one_run_out(windows, angle_deg, run, contact=None) -> dict:
+    """Four-fold protocol: for each run index, templates (their mean per angle), the
+    angle regression and the angle posterior from the other runs, predictions for
+    the held-out one by every estimator (`ESTIMATORS`); errors in degrees. With
+    ``contact [N]`` (whether the run detected a contact) only runs with a contact
+    calibrate: a run that touched nothing holds no signature of its angle."""
     windows, angle_deg, run = jnp.asarray(windows), np.asarray(angle_deg, float), np.asarray(run)
+    contact = np.ones(len(run), bool) if contact is None else np.asarray(contact, bool)
     angles = np.unique(angle_deg)
-    predictions = {name: np.empty(len(run)) for name in ("paper", "interpolated", "regression")}
+    predictions = {name: np.empty(len(run)) for name in ESTIMATORS}
     for held in np.unique(run):
-        train, test = run != held, np.flatnonzero(run == held)
-        templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0) for a in angles])
+        train, test = (run != held) & contact, np.flatnonzero(run == held)
+        present = np.array([np.any(train & (angle_deg == a)) for a in angles])
+        templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0) for a in angles[present]])
         errors = template_errors(windows[test], templates)
-        predictions["paper"][test] = classify_paper(errors, angles)
-        predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles)
+        predictions["paper"][test] = classify_paper(errors, angles[present])
+        predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles[present])
         model = fit_angle_regression(windows[np.flatnonzero(train)], angle_deg[train])
         predictions["regression"][test] = predict_angle(model, windows[test])
+        posterior = fit_angle_posterior(windows[np.flatnonzero(train)], angle_deg[train])
+        predictions["posterior"][test] = predict_angle_posterior(posterior, windows[test])[0]
     return {name: p - angle_deg for name, p in predictions.items()}
 
 
@@ -141,21 +268,26 @@ def summarise_errors(errors, angle_deg) -> dict:
                 mean_abs_deg=float(np.abs(errors).mean()), per_angle_deg=per_angle)
 
 
-def off_grid_errors(windows, angle_deg) -> dict:
+def off_grid_errors(windows, angle_deg, contact=None) -> dict:
     """Walls between the template angles: templates (mean of every run) at every
     other angle, 20, 40, ...; predictions for the runs at the angles in between, by
-    every estimator, the regression fitted on the same runs (errors in degrees)."""
+    every estimator, the regression and the posterior fitted on the same runs
+    (errors in degrees). ``contact`` as in `leave_one_run_out`."""
     windows, angle_deg = jnp.asarray(windows), np.asarray(angle_deg, float)
+    contact = np.ones(len(angle_deg), bool) if contact is None else np.asarray(contact, bool)
     angles = np.unique(angle_deg)
     if len(angles) < 3:
         raise ValueError(f"angle_deg: off-grid tests need at least 3 angles, got {len(angles)}")
-    train, held = angles[::2], angles[1::2]
-    templates = jnp.stack([jnp.mean(windows[np.flatnonzero(angle_deg == a)], 0) for a in train])
+    train = np.array([a for a in angles[::2] if np.any(contact & (angle_deg == a))])
+    held = angles[1::2]
+    templates = jnp.stack([jnp.mean(windows[np.flatnonzero(contact & (angle_deg == a))], 0) for a in train])
     test = np.flatnonzero(np.isin(angle_deg, held))
     errors = template_errors(windows[test], templates)
     truth = angle_deg[test]
-    trained = np.flatnonzero(np.isin(angle_deg, train))
+    trained = np.flatnonzero(np.isin(angle_deg, train) & contact)
     model = fit_angle_regression(windows[trained], angle_deg[trained])
+    posterior = fit_angle_posterior(windows[trained], angle_deg[trained])
     return {"paper": classify_paper(errors, train) - truth,
             "interpolated": classify_interpolated(windows[test], templates, train) - truth,
-            "regression": predict_angle(model, windows[test]) - truth}
+            "regression": predict_angle(model, windows[test]) - truth,
+            "posterior": predict_angle_posterior(posterior, windows[test])[0] - truth}

@@ -47,14 +47,24 @@ def radial_report(data: dict, seed: int = 0, features=None) -> dict:
 
 
 def orientation_report(data: dict) -> dict:
+    """Every estimator's errors (`summarise_errors`) over all runs, as the paper
+    counts them, and over the runs that detected a contact (``contact_*``: a run
+    that touched nothing gives no report on the robot), and between the templates."""
     meta = data["metadata"]
     windows = prepare_windows(data["counts"], data["onset"], meta["full_scale_rad"], meta["sample_rate_hz"])
-    errors = leave_one_run_out(windows, data["angle_deg"], data["run"])
-    off_grid = off_grid_errors(windows, data["angle_deg"])
-    return {name: dict(summarise_errors(e, data["angle_deg"]),
-                       off_grid_mean_abs_deg=float(np.mean(np.abs(off_grid[name]))),
-                       off_grid_rms_deg=float(np.sqrt(np.mean(np.square(off_grid[name])))))
-            for name, e in errors.items()}
+    angle, contact = np.asarray(data["angle_deg"], float), np.asarray(data["onset"]) >= 0
+    errors = leave_one_run_out(windows, angle, data["run"], contact)
+    off_grid = off_grid_errors(windows, angle, contact)
+    held = np.isin(angle, np.unique(angle)[1::2])
+    out = {}
+    for name, e in errors.items():
+        touched = summarise_errors(e[contact], angle[contact])
+        out[name] = dict(summarise_errors(e, angle),
+                         contact_se_deg=touched["se_deg"], contact_mean_abs_deg=touched["mean_abs_deg"],
+                         off_grid_mean_abs_deg=float(np.mean(np.abs(off_grid[name]))),
+                         off_grid_rms_deg=float(np.sqrt(np.mean(np.square(off_grid[name])))),
+                         off_grid_contact_mean_abs_deg=float(np.mean(np.abs(off_grid[name][contact[held]]))))
+    return out
 
 
 def calibration_posterior(f1, distance_mm, seed: int = 0, num_walkers: int = 16, num_steps: int = 1500):
@@ -101,19 +111,17 @@ def sensing_report(radial: dict, orientation: dict, seed: int = 0) -> dict:
         _, spread = calibration_posterior(f1[whisker == w], radial["distance_from_tip_mm"][whisker == w], seed)
         sigma_r[str(w + 1)] = spread
     methods = {}
-    # Our orientation estimator is the regression; the template interpolation is kept beside it.
-    for name, angle_method in (("paper", "paper"), ("ours", "regression")):
-        o = ori[angle_method]
-        methods[name] = dict(radial_se_mm=rad["radial_se_mm"][name],
-                             orientation_mean_deg=o["mean_deg"], orientation_se_deg=o["se_deg"],
-                             orientation_mean_abs_deg=o["mean_abs_deg"], orientation_per_angle_deg=o["per_angle_deg"],
-                             orientation_off_grid_mean_abs_deg=o["off_grid_mean_abs_deg"],
-                             orientation_off_grid_rms_deg=o["off_grid_rms_deg"],
-                             speed_ablation_se_mm=rad["speed_ablation_se_mm"][name])
-    interpolated = {f"orientation_{k}": v for k, v in ori["interpolated"].items()}
-    return dict(methods, template_interpolation=interpolated, paper_published=PAPER, calibrated_sigma_r_mm=sigma_r,
+    # Our orientation estimator is the angle posterior; the regression and the template
+    # interpolation are kept beside it.
+    for name, angle_method in (("paper", "paper"), ("ours", "posterior")):
+        methods[name] = dict({f"orientation_{k}": v for k, v in ori[angle_method].items()},
+                             radial_se_mm=rad["radial_se_mm"][name], speed_ablation_se_mm=rad["speed_ablation_se_mm"][name])
+    extra = {key: {f"orientation_{k}": v for k, v in ori[method].items()}
+             for key, method in (("angle_regression", "regression"), ("template_interpolation", "interpolated"))}
+    return dict(methods, **extra, paper_published=PAPER, calibrated_sigma_r_mm=sigma_r,
                 sensor_noise_counts=radial["metadata"]["noise_counts"],
-                radial_runs=int(len(whisker)), orientation_runs=int(len(orientation["run"])))
+                radial_runs=int(len(whisker)), orientation_runs=int(len(orientation["run"])),
+                orientation_runs_without_contact=int(np.sum(np.asarray(orientation["onset"]) < 0)))
 
 
 def format_report(report: dict) -> str:
@@ -126,16 +134,19 @@ def format_report(report: dict) -> str:
     lines.append("published   " + "".join(f"{pub.get(k, float('nan')):10.2f}" for k in keys))
     lines += ["", "speed confound (fit on slow whisks, test on fast): "
               + ", ".join(f"{n} {report[n]['speed_ablation_se_mm']:.2f} mm" for n in ("paper", "ours")),
-              "", "orientation error (deg, leave-one-run-out)   mean      se"]
-    rows = [("paper", report["paper"]), ("ours (regression)", report["ours"]),
-            ("template interpolation", report["template_interpolation"])]
+              "", f"orientation error (deg, leave-one-run-out; {report['orientation_runs_without_contact']} of "
+              f"{report['orientation_runs']} runs detected no contact)",
+              f"{'':28s}{'all runs':>16s}{'runs with a contact':>22s}", f"{'':28s}{'mean':>8s}{'se':>8s}{'se':>11s}{'mean abs':>11s}"]
+    rows = [("paper", report["paper"]), ("ours (angle posterior)", report["ours"]),
+            ("angle regression", report["angle_regression"]), ("template interpolation", report["template_interpolation"])]
     for name, r in rows:
-        lines.append(f"{name:44s}{r['orientation_mean_deg']:6.1f}  {r['orientation_se_deg']:6.1f}")
-    lines.append(f"{'published':44s}{report['paper_published']['orientation_mean_deg']:6.1f}  "
-                 f"{report['paper_published']['orientation_se_deg']:6.1f}")
+        lines.append(f"{name:28s}{r['orientation_mean_deg']:8.1f}{r['orientation_se_deg']:8.1f}"
+                     f"{r['orientation_contact_se_deg']:11.1f}{r['orientation_contact_mean_abs_deg']:11.1f}")
+    lines.append(f"{'published':28s}{report['paper_published']['orientation_mean_deg']:8.1f}"
+                 f"{report['paper_published']['orientation_se_deg']:8.1f}")
     lines += ["", "walls between the template angles (templates every 20 deg, tested half-way):"]
     for name, r in rows:
-        lines.append(f"{name:24s}mean abs {r['orientation_off_grid_mean_abs_deg']:5.1f} deg, "
+        lines.append(f"{name:28s}mean abs {r['orientation_off_grid_mean_abs_deg']:5.1f} deg, "
                      f"rms {r['orientation_off_grid_rms_deg']:5.1f} deg")
     lines += ["", "calibrated sigma_r per whisker (mm, emcee posterior predictive): "
               + ", ".join(f"{k}: {v:.2f}" for k, v in report["calibrated_sigma_r_mm"].items()),
