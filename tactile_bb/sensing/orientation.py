@@ -148,13 +148,16 @@ def _legendre_basis(angle_deg, range_deg, degree: int):
 
 
 def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage: float = 0.3, nu: float = 5.0,
-                        temperature: float = 4.0, resolution_deg: float = 0.5) -> AnglePosterior:
+                        temperature: float = 4.0, resolution_deg: float = 0.5,
+                        range_deg: tuple[float, float] | None = None) -> AnglePosterior:
     """Fit `AnglePosterior` to calibration ``windows [N, L, C]`` at ``angle_deg [N]``:
     the mean's coefficients by least squares (optimistix, through `fit_linear`, one
     fit per feature), the covariance from the residuals. The defaults were picked on
     the seed-0 dataset (degree 2 ... 5, shrinkage 0.1 ... 0.9, temperature 1 ... 100,
     Gaussian or Student-t) and checked on independent datasets (RESULTS.md).
-    ``degree`` defaults to 3, or one less than the number of distinct angles."""
+    ``degree`` defaults to 3, or one less than the number of distinct angles;
+    ``range_deg`` (the walls the sensor may meet, the prior's support) to the
+    training angles' range."""
     angle_deg = np.asarray(angle_deg, float)
     distinct = len(np.unique(angle_deg))
     degree = min(3, distinct - 1) if degree is None else degree
@@ -167,7 +170,9 @@ def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage
     mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
     scale = jnp.where(scale > 0, scale, 1.0)
     z = (features - mean) / scale
-    range_deg = (float(angle_deg.min()), float(angle_deg.max()))
+    range_deg = (float(angle_deg.min()), float(angle_deg.max())) if range_deg is None else tuple(map(float, range_deg))
+    if not range_deg[0] < range_deg[1]:
+        raise ValueError(f"range_deg must be an increasing pair, got {range_deg}")
     basis = _legendre_basis(angle_deg, range_deg, degree).astype(z.dtype)  # [N, D]
     n, f = z.shape
     fit = fit_linear(jnp.broadcast_to(basis, (f,) + basis.shape), z.T)
@@ -254,7 +259,9 @@ def leave_one_run_out(windows, angle_deg, run, contact=None) -> dict:
         predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles[present])
         model = fit_angle_regression(windows[np.flatnonzero(train)], angle_deg[train])
         predictions["regression"][test] = predict_angle(model, windows[test])
-        posterior = fit_angle_posterior(windows[np.flatnonzero(train)], angle_deg[train])
+        # The prior covers every angle of the protocol, also one whose runs are all held out.
+        posterior = fit_angle_posterior(windows[np.flatnonzero(train)], angle_deg[train],
+                                        range_deg=(angles[0], angles[-1]))
         predictions["posterior"][test] = predict_angle_posterior(posterior, windows[test])[0]
     return {name: p - angle_deg for name, p in predictions.items()}
 
@@ -286,7 +293,7 @@ def off_grid_errors(windows, angle_deg, contact=None) -> dict:
     truth = angle_deg[test]
     trained = np.flatnonzero(np.isin(angle_deg, train) & contact)
     model = fit_angle_regression(windows[trained], angle_deg[trained])
-    posterior = fit_angle_posterior(windows[trained], angle_deg[trained])
+    posterior = fit_angle_posterior(windows[trained], angle_deg[trained], range_deg=(angles[0], angles[-1]))
     return {"paper": classify_paper(errors, train) - truth,
             "interpolated": classify_interpolated(windows[test], templates, train) - truth,
             "regression": predict_angle(model, windows[test]) - truth,
