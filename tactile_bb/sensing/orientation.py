@@ -188,25 +188,35 @@ def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage
 
 
 @eqx.filter_jit
-def _angle_posterior(model: AnglePosterior, windows):
+def _angle_weights(model: AnglePosterior, windows):
     z = (angle_features(windows) - model.mean) / model.scale
     centre = _legendre_basis(model.grid_deg, model.range_deg, model.coef.shape[1] - 1) @ model.coef.T  # [G, F]
     gap = z[:, None, :] - centre[None]
     mahalanobis = jnp.einsum("ngf,fh,ngh->ng", gap, model.precision, gap)
     log_like = -0.5 * (model.nu + z.shape[1]) * jnp.log1p(mahalanobis / model.nu) / model.temperature
-    weight = jax.nn.softmax(log_like, -1)
-    mean = weight @ model.grid_deg
-    sd = jnp.sqrt(jnp.maximum(weight @ model.grid_deg**2 - mean**2, 0.0))
-    return mean, sd
+    return jax.nn.softmax(log_like, -1)
+
+
+def _checked_windows(model: AnglePosterior, windows):
+    windows = jnp.asarray(windows)
+    channels = model.mean.shape[0] // 6
+    if windows.ndim != 3 or windows.shape[-1] != channels:
+        raise ValueError(f"windows must be [N, L, {channels}], got shape {windows.shape}")
+    return windows
+
+
+def angle_posterior(model: AnglePosterior, windows) -> np.ndarray:
+    """The posterior ``[N, G]`` over ``model.grid_deg`` of each of ``windows [N, L, C]``
+    (probabilities of the grid's angles, summing to 1)."""
+    return np.asarray(_angle_weights(model, _checked_windows(model, windows)))
 
 
 def predict_angle_posterior(model: AnglePosterior, windows) -> tuple[np.ndarray, np.ndarray]:
     """Posterior mean and standard deviation (degrees) of the wall angle of each of
     ``windows [N, L, C]``."""
-    windows = jnp.asarray(windows)
-    if windows.ndim != 3 or windows.shape[-1] != model.mean.shape[0] // 6:
-        raise ValueError(f"windows must be [N, L, {model.mean.shape[0] // 6}], got shape {windows.shape}")
-    mean, sd = _angle_posterior(model, windows)
+    weight = _angle_weights(model, _checked_windows(model, windows))
+    mean = weight @ model.grid_deg
+    sd = jnp.sqrt(jnp.maximum(weight @ model.grid_deg**2 - mean**2, 0.0))
     return np.asarray(mean), np.asarray(sd)
 
 
