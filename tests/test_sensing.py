@@ -125,6 +125,8 @@ def test_angle_posterior_recovers_angles_between_its_training_angles_and_knows_i
         fit_angle_posterior(make(train[:8], 0.005), train[:8], degree=3)
     with pytest.raises(ValueError, match="windows must be"):
         predict_angle_posterior(model, jnp.zeros((2, 400, 6)))
+    with pytest.raises(ValueError, match="angle_deg"):
+        fit_angle_posterior(make(train, 0.005), train[:-1])
 
 
 def test_bad_signals_get_clear_errors():

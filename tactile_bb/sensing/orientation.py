@@ -158,7 +158,11 @@ def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage
     ``degree`` defaults to 3, or one less than the number of distinct angles;
     ``range_deg`` (the walls the sensor may meet, the prior's support) to the
     training angles' range."""
-    angle_deg = np.asarray(angle_deg, float)
+    windows, angle_deg = jnp.asarray(windows), np.asarray(angle_deg, float)
+    if windows.ndim != 3 or angle_deg.shape != windows.shape[:1]:
+        raise ValueError(f"windows must be [N, L, C] and angle_deg [N], got shapes {windows.shape} and {angle_deg.shape}")
+    if not (np.all(np.isfinite(angle_deg)) and bool(jnp.all(jnp.isfinite(windows)))):
+        raise ValueError("windows and angle_deg must be finite (NaN or inf found)")
     distinct = len(np.unique(angle_deg))
     degree = min(3, distinct - 1) if degree is None else degree
     if degree < 1 or not 0 <= shrinkage <= 1 or not nu > 0 or not temperature > 0 or not resolution_deg > 0:
@@ -166,7 +170,7 @@ def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage
                          f"resolution_deg > 0, got {degree}, {shrinkage}, {nu}, {temperature}, {resolution_deg}")
     if distinct <= degree:
         raise ValueError(f"angle_deg: a degree-{degree} mean needs more than {degree} distinct angles, got {distinct}")
-    features = angle_features(jnp.asarray(windows))
+    features = angle_features(windows)
     mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
     scale = jnp.where(scale > 0, scale, 1.0)
     z = (features - mean) / scale
