@@ -18,7 +18,11 @@ errors of left-out runs and of walls half-way between the calibration angles) ar
 the sigma_r and sigma_theta handed to the mapping model. Each report also carries
 its own spreads: its whisker's radial error, and its angle posterior's standard
 deviation, scaled so that the calibration's held-out errors have unit RMS in those
-units (a contact whose wall run detected nothing gets the flat prior's spread).
+units. A contact whose wall run detected nothing, or whose reading lies within
+``edge_deg`` of either end of the calibrated range, says nothing of the surface's
+orientation and gets the spread of a uniform angle (pi / sqrt(3) rad): the sensor
+cannot tell a wall at the end of its range from one beyond it, and about a quarter
+of the mapping robot's contacts meet surfaces beyond it.
 Lengths: m in the physics, mm in the classifiers, dm in mapping.
 """
 
@@ -41,6 +45,7 @@ from tactile_bb.sim.whisker import WALL, WhiskerSpec
 
 RATE_RANGE = (math.pi / 12, math.pi / 4)  # rad/s, the radial dataset's turning speeds
 ANGLE_RANGE = (20.0, 160.0)  # degrees: the wall angles the orientation calibration covers
+UNKNOWN_ANGLE_SD = math.pi / math.sqrt(3.0)  # rad: a uniform angle's standard deviation
 
 
 @dataclass(frozen=True)
@@ -53,11 +58,12 @@ class PhysicalSensorSettings:
     orientation_step_deg: float = 10.0  # calibration wall angles, 20 ... 160
     orientation_repeats: int = 4
     angle_bin_deg: float = 2.0  # resolution of the wall angles simulated for contacts
+    edge_deg: float = 2.0  # readings this close to either end of ANGLE_RANGE carry no orientation
     noise_counts: float = 3.0
     behaviour: BodyWhisk = BodyWhisk()
 
     def __post_init__(self):
-        for name in ("radial_step_mm", "radial_span_mm", "orientation_step_deg", "angle_bin_deg"):
+        for name in ("radial_step_mm", "radial_span_mm", "orientation_step_deg", "angle_bin_deg", "edge_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PhysicalSensorSettings.{name} must be positive, got {getattr(self, name)}")
         for name in ("radial_repeats", "orientation_repeats"):
@@ -204,8 +210,11 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
         estimate, sd = predict_angle_posterior(model, windows)
         estimate = np.clip(estimate, *ANGLE_RANGE)
         resolution = float(model.grid_deg[1] - model.grid_deg[0])
-        sd = np.where(rec.onset[which] >= 0, np.maximum(sensor.orientation_sd_scale * sd, resolution),
-                      model.prior_sd_deg)
+        edge = sensor.settings.edge_deg
+        informative = ((rec.onset[which] >= 0) & (estimate > ANGLE_RANGE[0] + edge)
+                       & (estimate < ANGLE_RANGE[1] - edge))
         normal_out[pose_idx, w_idx] = np.angle(np.exp(1j * (heading + np.radians(estimate) + np.pi / 2)))
-        spread[pose_idx, w_idx, 1] = np.radians(sd)
+        spread[pose_idx, w_idx, 1] = np.where(informative,
+                                              np.radians(np.maximum(sensor.orientation_sd_scale * sd, resolution)),
+                                              UNKNOWN_ANGLE_SD)
     return radial_out, normal_out, spread

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tactile_bb.mapping import MappingSettings, run_mapping
-from tactile_bb.physical_sensor import PhysicalSensorSettings, calibrate, physical_reports
+from tactile_bb.physical_sensor import UNKNOWN_ANGLE_SD, PhysicalSensorSettings, calibrate, physical_reports
 from tactile_bb.sim import Robot, random_arena
 
 ROBOT = Robot()
@@ -45,6 +45,20 @@ def test_reports_scatter_as_the_calibration_says(sensor):
     same_r, same_n, _ = physical_reports(rng, sensor, untouched, radial, normal, direction, ROBOT.whisker_angles)
     np.testing.assert_array_equal(same_r, radial)
     np.testing.assert_array_equal(same_n, normal)
+
+
+def test_a_surface_beyond_the_calibrated_angles_is_reported_without_orientation(sensor):
+    """Walls at 175 and -100 degrees to the heading lie outside the 20 ... 160 the
+    sensor was calibrated on: their readings pile up at the range's end, and the
+    reports say so with a uniform angle's spread instead of a confident wrong one."""
+    rng = np.random.default_rng(8)
+    touched = np.zeros((2, 6), bool)
+    touched[:, 2] = True
+    direction = np.zeros((2, 6))
+    heading = direction - np.asarray(ROBOT.whisker_angles)
+    normal = heading + np.radians([[175.0], [-100.0]]) + math.pi / 2
+    _, _, spread = physical_reports(rng, sensor, touched, np.full((2, 6), 0.8), normal, direction, ROBOT.whisker_angles)
+    np.testing.assert_allclose(spread[:, 2, 1], UNKNOWN_ANGLE_SD)
 
 
 def test_sensor_checks_the_whisker_count(sensor):

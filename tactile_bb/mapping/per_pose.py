@@ -161,8 +161,12 @@ def report_noise(noise, sensor: PhysicalSensor | None) -> NoiseModel:
 
 def model_params(arena: Arena, sensor: PhysicalSensor | None = None) -> ModelParams:
     """The paper's constants for ``arena``'s table size, with a physical sensor's
-    calibrated sigma_r and sigma_theta if one is given."""
-    sigmas = {} if sensor is None else dict(sigma_r=sensor.sigma_r, sigma_theta=sensor.sigma_theta)
+    calibrated sigma_r and sigma_theta if one is given (sigma_theta at least the
+    paper's: it also sets how far a leg's heading may stray from its table's, and
+    legs are estimated from several reports, not read)."""
+    paper = ModelParams.paper()
+    sigmas = {} if sensor is None else dict(sigma_r=sensor.sigma_r,
+                                             sigma_theta=max(sensor.sigma_theta, float(paper.sigma_theta)))
     return ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
                              leg_width=arena.leg_width, **sigmas)
 
