@@ -139,7 +139,8 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
     contact = walls["onset"] >= 0  # a run that touched nothing holds no signature of its angle
-    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"], contact)["posterior"][contact]
+    on_grid = leave_one_run_out(windows, walls["angle_deg"], walls["run"], contact,
+                                 estimators=("posterior",))["posterior"][contact]
     model = fit_angle_posterior(windows[contact], walls["angle_deg"][contact], range_deg=ANGLE_RANGE)
     # Contacts meet walls at any angle: validate half-way between the calibration angles too.
     between = tuple(np.asarray(angles[:-1]) + settings.orientation_step_deg / 2)

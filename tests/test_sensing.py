@@ -75,6 +75,11 @@ def test_template_classifier_recovers_every_angle_from_noiseless_templates():
     windows = jnp.repeat(templates, 4, axis=0)
     errors = leave_one_run_out(windows, np.repeat(angles, 4), np.tile(np.arange(4), len(angles)))
     assert np.all(errors["paper"] == 0)
+    # One estimator alone gives the same errors as in company.
+    alone = leave_one_run_out(windows, np.repeat(angles, 4), np.tile(np.arange(4), len(angles)), estimators=("paper",))
+    assert list(alone) == ["paper"] and np.array_equal(alone["paper"], errors["paper"])
+    with pytest.raises(ValueError, match="estimators"):
+        leave_one_run_out(windows, np.repeat(angles, 4), np.tile(np.arange(4), len(angles)), estimators=("best",))
 
 
 def test_interpolation_is_exact_for_signals_linear_in_the_angle():

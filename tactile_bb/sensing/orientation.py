@@ -254,29 +254,36 @@ def predict_angle(model: AngleRegression, windows) -> np.ndarray:
 ESTIMATORS = ("paper", "interpolated", "regression", "posterior")
 
 
-def leave_one_run_out(windows, angle_deg, run, contact=None) -> dict:
+def leave_one_run_out(windows, angle_deg, run, contact=None, estimators=ESTIMATORS) -> dict:
     """Four-fold protocol: for each run index, templates (their mean per angle), the
     angle regression and the angle posterior from the other runs, predictions for
-    the held-out one by every estimator (`ESTIMATORS`); errors in degrees. With
-    ``contact [N]`` (whether the run detected a contact) only runs with a contact
-    calibrate: a run that touched nothing holds no signature of its angle."""
+    the held-out one by each of ``estimators`` (of `ESTIMATORS`); errors in degrees.
+    With ``contact [N]`` (whether the run detected a contact) only runs with a
+    contact calibrate: a run that touched nothing holds no signature of its angle."""
+    unknown = set(estimators) - set(ESTIMATORS)
+    if unknown:
+        raise ValueError(f"estimators: unknown {sorted(unknown)}; choose from {ESTIMATORS}")
     windows, angle_deg, run = jnp.asarray(windows), np.asarray(angle_deg, float), np.asarray(run)
     contact = np.ones(len(run), bool) if contact is None else np.asarray(contact, bool)
     angles = np.unique(angle_deg)
-    predictions = {name: np.empty(len(run)) for name in ESTIMATORS}
+    predictions = {name: np.empty(len(run)) for name in estimators}
     for held in np.unique(run):
         train, test = (run != held) & contact, np.flatnonzero(run == held)
-        present = np.array([np.any(train & (angle_deg == a)) for a in angles])
-        templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0) for a in angles[present]])
-        errors = template_errors(windows[test], templates)
-        predictions["paper"][test] = classify_paper(errors, angles[present])
-        predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles[present])
-        model = fit_angle_regression(windows[np.flatnonzero(train)], angle_deg[train])
-        predictions["regression"][test] = predict_angle(model, windows[test])
-        # The prior covers every angle of the protocol, also one whose runs are all held out.
-        posterior = fit_angle_posterior(windows[np.flatnonzero(train)], angle_deg[train],
-                                        range_deg=(angles[0], angles[-1]))
-        predictions["posterior"][test] = predict_angle_posterior(posterior, windows[test])[0]
+        fitted = windows[np.flatnonzero(train)]
+        if {"paper", "interpolated"} & set(estimators):
+            present = np.array([np.any(train & (angle_deg == a)) for a in angles])
+            templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0)
+                                   for a in angles[present]])
+        if "paper" in estimators:
+            predictions["paper"][test] = classify_paper(template_errors(windows[test], templates), angles[present])
+        if "interpolated" in estimators:
+            predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles[present])
+        if "regression" in estimators:
+            predictions["regression"][test] = predict_angle(fit_angle_regression(fitted, angle_deg[train]), windows[test])
+        if "posterior" in estimators:
+            # The prior covers every angle of the protocol, also one whose runs are all held out.
+            posterior = fit_angle_posterior(fitted, angle_deg[train], range_deg=(angles[0], angles[-1]))
+            predictions["posterior"][test] = predict_angle_posterior(posterior, windows[test])[0]
     return {name: p - angle_deg for name, p in predictions.items()}
 
 
