@@ -70,6 +70,9 @@ def cmd_map(args) -> int:
     print(f"per pose: precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
           f"tables found {m['tables_found']}/{len(result.arena.tables)}  phantoms {m['phantoms']} "
           f"({m['phantoms_near_walls']} near walls)  {m['runtime_s']:.1f} s")
+    if m["capacity_overflow"]:
+        print(f"note: {m['capacity_overflow']} birth proposals found a pose's board full ({settings.max_tables} tables, "
+              f"{settings.max_legs} legs) and were rejected (MappingSettings sets the capacities)")
     if args.mode == "paper":
         write_json(out / "map.json", {"per_pose": result.map_tables()})
         write_json(out / "metrics.json", result.metrics)
@@ -93,7 +96,13 @@ def cmd_map(args) -> int:
     print(f"fused map: precision {show(f['precision'])}  recall {show(f['recall'])}  f1 {show(f['f1'])}  "
           f"tables {f['map_tables']} (found {f['tables_found']}/{f['tables']})  phantoms {f['phantoms']} "
           f"({f['phantoms_near_walls']} near walls)  centre error {show(f['centre_error'])} dm  "
-          f"R-hat {show(f['rhat_num_tables'])} after {f['rounds']} round(s)  {f['runtime_s']:.1f} s")
+          f"R-hat {show(f['rhat_num_tables'])} after {f['rounds']} round(s) ({f['stopped'] or 'running'})  "
+          f"{f['runtime_s']:.1f} s")
+    if f["capacity_overflow"]:
+        s = fused_settings
+        print(f"note: {f['capacity_overflow']} birth proposals found a board full ({s.max_tables} tables, {s.max_legs} "
+              f"legs, {s.max_walls} wall pieces) and were rejected: the map is the posterior over boards of at most "
+              "that many objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
 

@@ -11,7 +11,8 @@ import pytest
 from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
-from tactile_bb.mapping.fused import FusedSettings, fused_config, run_fused_mapping, score_fused, summarise
+from tactile_bb.mapping.fused import (FusedSettings, fused_config, run_fused_mapping, score_fused, stop_reason,
+                                      summarise)
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
                                      delta_wall_local, local_cause_sums, rasterise_free_space,
@@ -306,8 +307,9 @@ def test_run_fused_checks_its_arguments(scene_runs):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty",
                                   pytest.param("twelve", marks=pytest.mark.xfail(
-                                      reason="measured F1 0.80 on 2026-12-17: some of the twelve tables stay below "
-                                             "existence 0.5 within the default rounds"))])
+                                      reason="measured F1 0.74-0.86 (2026-12-18): full leg capacity, and tables "
+                                             "that three orphans support gain only a few nats "
+                                             "(benchmarks/NOTES.md)"))])
 def test_fused_map_on_arenas(name, tmp_path):
     arena = {"paper": paper_arena(),
              "rotated": Arena(((8.0, 8.0, 0.7), (20.0, 9.0, -1.2), (14.0, 21.0, 1.5))),
@@ -326,6 +328,24 @@ def test_fused_map_on_arenas(name, tmp_path):
     write_json(tmp_path / "metrics.json", score_fused(result))  # strict JSON: undefined scores are null
     write_json(tmp_path / "map.json", result.to_json())
 
+
+
+def test_rounds_go_on_while_agreeing_chains_still_find_tables():
+    # Four ladders that agree at every record (R-hat 1) but have gained a table from one
+    # round to the next are still climbing: only a flat count may stop the run.
+    settings = FusedSettings(num_samples=10, min_rounds=2, max_rounds=4)
+
+    def ladders(counts):  # [N] shared by every one of 4 ladders -> [N, 4]
+        return np.repeat(np.asarray(counts)[:, None], 4, 1)
+
+    assert stop_reason(ladders([3] * 10 + [4] * 10), settings) is None
+    assert stop_reason(ladders([4] * 20), settings) == "mixed"
+    assert stop_reason(ladders([4] * 10), settings) is None  # fewer than min_rounds
+    assert stop_reason(ladders([3] * 30 + [4] * 10), settings) == "max_rounds"
+    disagreeing = np.stack([np.full(20, 2), np.full(20, 4), np.full(20, 2), np.full(20, 4)], 1)
+    assert stop_reason(disagreeing, settings) is None  # flat, but the ladders disagree
+    with pytest.raises(ValueError, match="max_count_drift"):
+        FusedSettings(max_count_drift=-1.0)
 
 def test_ablation_summarises_resumable_sweeps(tmp_path, monkeypatch):
     from tactile_bb import ablation

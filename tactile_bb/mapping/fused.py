@@ -10,7 +10,8 @@ pose covariance, and its legs; the wall pieces of the best chain.
 
 ``run_fused_mapping`` does all of it in one batch, continuing the chains (one
 compiled run, rounds of ``num_samples`` records) until the R-hat of the table count
-over the ladders reaches ``target_rhat`` or ``max_rounds`` ran; ``FusedMapper`` does
+over the ladders reaches ``target_rhat`` and the count stops drifting between rounds
+(``stop_reason``), or ``max_rounds`` ran; ``FusedMapper`` does
 it along the trajectory, one stretch of poses at a time, each run warm-started from
 the last with every state kept at its rung.
 """
@@ -48,9 +49,11 @@ class FusedSettings:
     ``walls``, ``free_space`` and ``side_rule`` choose the model (the ablation turns
     them off one at a time); the rest size the boards and the tempering run: ``num_rungs``
     inverse temperatures from 1 down to ``beta_min``, ``num_chains`` ladders, and
-    ``num_samples`` records ``thin`` steps apart per round, up to ``max_rounds``
-    rounds until the table count's R-hat is at most ``target_rhat``; the first
-    ``burn_in`` fraction of all records is discarded."""
+    ``num_samples`` records ``thin`` steps apart per round, at least ``min_rounds``
+    and at most ``max_rounds`` rounds, until the table count's R-hat is at most
+    ``target_rhat`` and its mean over the last round differs from the round before's
+    by at most ``max_count_drift`` tables; the first ``burn_in`` fraction of all
+    records is discarded."""
 
     walls: bool = True
     free_space: bool = True
@@ -65,8 +68,12 @@ class FusedSettings:
     thin: int = 50
     burn_in: float = 0.5
     # The run is continued, num_samples records at a time, until the R-hat of the
-    # table count at beta = 1 is at most target_rhat or max_rounds ran.
+    # table count at beta = 1 is at most target_rhat and the count no longer drifts,
+    # or max_rounds ran. R-hat alone stopped chains that agreed while they were still
+    # finding tables (they all climb together): the drift between rounds sees that.
     target_rhat: float = 1.1
+    max_count_drift: float = 0.5
+    min_rounds: int = 2
     max_rounds: int = 8
     existence_threshold: float = 0.5
     match_distance: float = 1.0
@@ -74,7 +81,8 @@ class FusedSettings:
     grid: tuple[int, int, int] = (10, 10, 4)
 
     def __post_init__(self):
-        for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "max_rounds"):
+        for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "min_rounds",
+                     "max_rounds"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"FusedSettings.{name} must be an integer >= 1, got {value!r}")
@@ -82,6 +90,8 @@ class FusedSettings:
             raise ValueError(f"FusedSettings.beta_min must lie in (0, 1], got {self.beta_min}")
         if not self.target_rhat >= 1:
             raise ValueError(f"FusedSettings.target_rhat must be >= 1, got {self.target_rhat}")
+        if not self.max_count_drift >= 0:
+            raise ValueError(f"FusedSettings.max_count_drift must be >= 0, got {self.max_count_drift}")
         if not 0 <= self.burn_in < 1:
             raise ValueError(f"FusedSettings.burn_in must lie in [0, 1), got {self.burn_in}")
         if not 0 < self.existence_threshold <= 1:
@@ -201,6 +211,8 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     diagnostics = {
         "rhat_num_tables": table_count_rhat(run, settings.burn_in),
         "rounds": records // settings.num_samples,
+        "count_drift": round_drift(cold_table_counts(run), settings.num_samples),
+        "stopped": stop_reason(cold_table_counts(run), settings),
         "swap_rates": run.stats.swap_rates(),
         "acceptance": run.stats.acceptance(),
         "capacity_overflow": int(np.asarray(run.stats.overflow)),
@@ -288,29 +300,63 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
 
 def table_count_rhat(run: FusedRun, burn_in: float) -> float:
     """R-hat over the ladders of the number of tables at beta = 1, after burn-in (1.0
-    when every draw agrees; NaN with a single ladder)."""
-    counts = np.asarray(run.samples.num_tables)[:, 0]  # [N, C]
+    when every draw agrees, infinite when each ladder is flat at its own count; NaN
+    with a single ladder)."""
+    return count_rhat(cold_table_counts(run), burn_in)
+
+
+def cold_table_counts(run: FusedRun) -> np.ndarray:
+    """``[N, C]`` the number of tables of every ladder's beta = 1 chain at each record."""
+    return np.asarray(run.samples.num_tables)[:, 0]
+
+
+def count_rhat(counts: np.ndarray, burn_in: float) -> float:
+    """``table_count_rhat`` of table counts ``[N, C]``."""
     counts = counts[int(burn_in * counts.shape[0]):].T.astype(float)
     if counts.shape[0] < 2:
         return float("nan")
     if np.all(counts == counts.flat[0]):
         return 1.0
+    if np.all(counts == counts[:, :1]):  # every ladder flat, at different counts: no within-chain spread
+        return float("inf")
     return float(rhat(counts))
+
+
+def round_drift(counts: np.ndarray, num_samples: int) -> float:
+    """The change of the mean table count ``[N, C]`` (over every ladder) from the
+    second-last round of ``num_samples`` records to the last (NaN after one round)."""
+    if counts.shape[0] < 2 * num_samples:
+        return float("nan")
+    return float(counts[-num_samples:].mean() - counts[-2 * num_samples:-num_samples].mean())
+
+
+def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
+    """Why the rounds may stop, given the table counts ``[N, C]`` of the rounds so far,
+    or None while they must go on: "mixed" once R-hat and the drift are both small
+    (a NaN R-hat, one ladder, counts as small), "max_rounds" at the cap."""
+    rounds = counts.shape[0] // settings.num_samples
+    if rounds >= settings.max_rounds:
+        return "max_rounds"
+    if rounds < settings.min_rounds:
+        return None
+    drift = round_drift(counts, settings.num_samples)
+    if not count_rhat(counts, settings.burn_in) > settings.target_rhat and not abs(drift) > settings.max_count_drift:
+        return "mixed"
+    return None
 
 
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
                         on_round=lambda index, rhat: None) -> FusedRun:
-    """``_sample``, continued from the rung-ordered states while the table count's R-hat
-    exceeds ``target_rhat`` (at most ``max_rounds`` rounds, one compiled run);
-    ``on_round(rounds_done, rhat)`` hears of each further round before it runs."""
+    """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
+    so (one compiled run); ``on_round(rounds_done, rhat)`` hears of each further
+    round before it runs."""
     run = _sample(key, model, data, settings, previous)
-    for round_index in range(1, settings.max_rounds):
-        rhat_now = table_count_rhat(run, settings.burn_in)
-        if not rhat_now > settings.target_rhat:  # NaN: one ladder, nothing to compare
-            break
-        on_round(round_index, rhat_now)
-        more = _sample(jax.random.fold_in(key, round_index), model, data, settings, rung_ordered_states(run))
+    rounds = 1
+    while stop_reason(cold_table_counts(run), settings) is None:
+        on_round(rounds, table_count_rhat(run, settings.burn_in))
+        more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run))
         run = concatenate_runs(run, more)
+        rounds += 1
     return run
 
 
