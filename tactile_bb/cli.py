@@ -99,9 +99,8 @@ def cmd_map(args) -> int:
           f"R-hat {show(f['rhat_num_tables'])} after {f['rounds']} round(s) ({f['stopped'] or 'running'})  "
           f"{f['runtime_s']:.1f} s")
     if f["capacity_overflow"]:
-        s = fused_settings
-        print(f"note: {f['capacity_overflow']} birth proposals found a board full ({s.max_tables} tables, {s.max_legs} "
-              f"legs, {s.max_walls} wall pieces) and were rejected: the map is the posterior over boards of at most "
+        print(f"note: {f['capacity_overflow']} birth proposals found a board full ({fused_settings.max_tables} tables, "
+              f"{fused_settings.max_legs} legs, {fused_settings.max_walls} wall pieces) and were rejected: the map is the posterior over boards of at most "
               "that many objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0

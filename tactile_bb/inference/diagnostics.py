@@ -29,12 +29,18 @@ def ess(draws) -> float:
 
 
 def rhat(draws) -> float:
-    """Rank-normalised split R-hat of scalar ``draws`` shaped ``[chains, steps]``."""
+    """Rank-normalised split R-hat of scalar ``draws`` shaped ``[chains, steps]``: 1.0
+    when every draw agrees, infinite when each chain is flat at its own value (no
+    within-chain spread; ArviZ would divide by zero)."""
     import arviz as az
 
     draws = np.asarray(draws, dtype=float)
     if draws.ndim != 2 or draws.shape[0] < 2:
         raise ValueError(f"draws must have shape [chains >= 2, steps], got {draws.shape}")
+    if np.all(draws == draws.flat[0]):
+        return 1.0
+    if np.all(draws == draws[:, :1]):
+        return float("inf")
     return float(az.rhat(az.convert_to_dataset({"x": draws}))["x"].item())
 
 

@@ -208,11 +208,12 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
                        "covariance": np.asarray(cov, float).tolist(),
                        "legs": _cluster_legs(samples, rows[members]), "samples": int(len(members))})
     tables = sorted((t for t in tables if t["existence"] >= 0.05), key=lambda t: -t["existence"])
+    counts = cold_table_counts(run)
     diagnostics = {
-        "rhat_num_tables": table_count_rhat(run, settings.burn_in),
+        "rhat_num_tables": count_rhat(counts, settings.burn_in),
         "rounds": records // settings.num_samples,
-        "count_drift": round_drift(cold_table_counts(run), settings.num_samples),
-        "stopped": stop_reason(cold_table_counts(run), settings),
+        "count_drift": round_drift(counts, settings.num_samples),
+        "stopped": stop_reason(counts, settings),
         "swap_rates": run.stats.swap_rates(),
         "acceptance": run.stats.acceptance(),
         "capacity_overflow": int(np.asarray(run.stats.overflow)),
@@ -312,14 +313,8 @@ def cold_table_counts(run: FusedRun) -> np.ndarray:
 
 def count_rhat(counts: np.ndarray, burn_in: float) -> float:
     """``table_count_rhat`` of table counts ``[N, C]``."""
-    counts = counts[int(burn_in * counts.shape[0]):].T.astype(float)
-    if counts.shape[0] < 2:
-        return float("nan")
-    if np.all(counts == counts.flat[0]):
-        return 1.0
-    if np.all(counts == counts[:, :1]):  # every ladder flat, at different counts: no within-chain spread
-        return float("inf")
-    return float(rhat(counts))
+    counts = counts[int(burn_in * counts.shape[0]):].T
+    return float("nan") if counts.shape[0] < 2 else rhat(counts)
 
 
 def round_drift(counts: np.ndarray, num_samples: int) -> float:
@@ -352,8 +347,8 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
     round before it runs."""
     run = _sample(key, model, data, settings, previous)
     rounds = 1
-    while stop_reason(cold_table_counts(run), settings) is None:
-        on_round(rounds, table_count_rhat(run, settings.burn_in))
+    while stop_reason(counts := cold_table_counts(run), settings) is None:
+        on_round(rounds, count_rhat(counts, settings.burn_in))
         more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run))
         run = concatenate_runs(run, more)
         rounds += 1
