@@ -59,15 +59,48 @@ def pytest_runtest_protocol(item, nextitem):
     _COMPILE_BY_TEST[item.nodeid] = _compiling[0] - compiling
 
 
+def _accounts() -> dict:
+    mine, theirs = _cpu_split()
+    return dict(cpu_by_test=_CPU_BY_TEST, compile_by_test=_COMPILE_BY_TEST, mine=mine, theirs=theirs,
+                compiling=list(_compiling))
+
+
+_WORKER_ACCOUNTS: list[dict] = []
+
+
+def pytest_sessionfinish(session):
+    # Under pytest-xdist each worker hands its CPU accounts to the controller, which
+    # prints the suite's total (the workers are its children, but not yet reaped).
+    if hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["tactile_bb_accounts"] = _accounts()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    accounts = getattr(node, "workeroutput", {}).get("tactile_bb_accounts")
+    if accounts:
+        _WORKER_ACCOUNTS.append(accounts)
+
+
 def pytest_terminal_summary(terminalreporter):
-    top = sorted(_CPU_BY_TEST.items(), key=lambda kv: -kv[1])[:25]
+    if hasattr(terminalreporter.config, "workeroutput"):
+        return
+    own = _accounts()
+    workers = _WORKER_ACCOUNTS or [own]
+    by_test, compile_by_test = {}, {}
+    for accounts in workers:
+        by_test.update(accounts["cpu_by_test"])
+        compile_by_test.update(accounts["compile_by_test"])
+    top = sorted(by_test.items(), key=lambda kv: -kv[1])[:25]
     if top:
         terminalreporter.write_line("CPU time of the costliest tests (s, setup and subprocesses included), and the "
-                                    "wall time this process spent compiling in them:")
+                                    "wall time its process spent compiling in them:")
         for nodeid, seconds in top:
-            terminalreporter.write_line(f"  {seconds:7.1f}  {_COMPILE_BY_TEST.get(nodeid, 0.0):7.1f}  {nodeid}")
+            terminalreporter.write_line(f"  {seconds:7.1f}  {compile_by_test.get(nodeid, 0.0):7.1f}  {nodeid}")
     # The suite is budgeted by CPU time (a loaded machine stretches wall time).
-    mine, theirs = _cpu_split()
-    terminalreporter.write_line(f"pytest CPU time: {(mine + theirs) / 60:.1f} min ({mine / 60:.1f} in pytest, "
-                                f"{theirs / 60:.1f} in subprocesses and notebook kernels); this process compiled "
-                                f"{_compiling[1]} programs in {_compiling[0] / 60:.1f} min wall")
+    mine = sum(a["mine"] for a in workers) + (own["mine"] if _WORKER_ACCOUNTS else 0.0)
+    theirs = sum(a["theirs"] for a in workers)
+    programs, compiling = sum(a["compiling"][1] for a in workers), sum(a["compiling"][0] for a in workers)
+    terminalreporter.write_line(f"pytest CPU time: {(mine + theirs) / 60:.1f} min ({mine / 60:.1f} in pytest's "
+                                f"{len(workers)} test process(es) and controller, {theirs / 60:.1f} in subprocesses and "
+                                f"notebook kernels); they compiled {programs} programs in {compiling / 60:.1f} min wall")

@@ -11,8 +11,9 @@ import pytest
 from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
-from tactile_bb.mapping.fused import (FusedSettings, fused_config, run_fused_mapping, score_fused, stop_reason,
-                                      summarise)
+from tactile_bb.mapping.fused import (FusedSettings, _leader_clusters, fused_config, run_fused_mapping, score_fused,
+                                      stop_reason, summarise)
+from tactile_bb.mapping.scoring import heading_error
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
                                      delta_wall_local, local_cause_sums, rasterise_free_space,
@@ -284,6 +285,29 @@ def test_summary_clusters_tables_across_samples(scene_runs):
     np.testing.assert_allclose(cov[2, 2], cov[0, 0], rtol=1e-6)  # headings unwrapped across the copies
     assert a["legs"] == [{"corner": 1, "existence": 1.0, "pose": [12.0, 7.0, pytest.approx(0.3)]}]
     assert tables[1]["legs"] == [] and tables[1]["samples"] == 3
+
+
+def test_leader_clusters_equal_recounting_every_round():
+    # The summary's clusters, with counts kept up to date block by block, are the ones
+    # a full recount of the remaining poses' neighbours gives before every cluster.
+    rng = np.random.default_rng(0)
+    centres = rng.uniform(-10, 10, (8, 3))
+    points = np.concatenate([centres[rng.integers(0, 8, 600)] + rng.normal(0, [0.4, 0.4, 0.2], (600, 3)),
+                             rng.uniform(-10, 10, (60, 3)), np.repeat(centres[:1], 5, 0)])
+    remaining, expected = np.ones(len(points), bool), []
+    while remaining.any():
+        idx = np.flatnonzero(remaining)
+        p = points[idx]
+        close = (np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1) < 1.0) & (
+            heading_error(p[:, None, 2], p[None, :, 2]) < 0.25)
+        members = idx[close[np.argmax(close.sum(1))]]
+        remaining[members] = False
+        expected.append(members)
+    got = _leader_clusters(points, 1.0, 0.25, block=64)
+    assert len(got) == len(expected) > 8
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a, b)
+    assert _leader_clusters(np.zeros((0, 3)), 1.0, 0.25) == []
 
 
 def wrap(angle):

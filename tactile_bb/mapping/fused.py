@@ -191,15 +191,7 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     points = samples.table_pose[active]
     draw_of = rows[:, 0] * active.shape[1] + rows[:, 1]
     tables = []
-    remaining = np.ones(len(points), bool)
-    while remaining.any():
-        # The densest remaining table leads a cluster of every table near it.
-        idx = np.flatnonzero(remaining)
-        p = points[idx]
-        close = (np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1) < settings.match_distance) & (
-            heading_error(p[:, None, 2], p[None, :, 2]) < settings.match_angle)
-        members = idx[close[np.argmax(close.sum(1))]]
-        remaining[members] = False
+    for members in _leader_clusters(points, settings.match_distance, settings.match_angle):
         theta0 = _circular_mean_pi(points[members, 2])
         unwrapped = np.column_stack([points[members, :2], theta0 + wrap_angle(points[members, 2] - theta0, math.pi)])
         cov = np.cov(unwrapped.T) if len(members) > 1 else np.zeros((3, 3))
@@ -220,6 +212,49 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         "draws": int(draws),
     }
     return tables, diagnostics
+
+
+def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512) -> list[np.ndarray]:
+    """Greedy clusters of table poses ``points [n, 3]``: the remaining pose with the
+    most remaining neighbours (centre within ``max_distance``, heading within
+    ``max_angle`` modulo a half turn) leads a cluster of all of them, until none is
+    left. Neighbour counts are computed once, in blocks of poses sorted by x (a block
+    meets only the poses in its x range), and lowered as clusters are removed: at most
+    O(n^2) time and O(block n) memory, where recounting every round cost O(k n^2) for
+    k clusters and an n x n matrix."""
+    xy = points[:, :2]
+    # |theta_a - theta_b| < max_angle modulo pi  <=>  cos 2(theta_a - theta_b) > cos 2 max_angle
+    c2, s2 = np.cos(2 * points[:, 2]), np.sin(2 * points[:, 2])
+    cos_max = math.cos(2 * max_angle) if max_angle <= math.pi / 2 else -np.inf
+
+    def close(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [len(a), len(b)]
+        d = xy[a, None] - xy[None, b]
+        near = d[..., 0] ** 2 + d[..., 1] ** 2 < max_distance ** 2
+        return near & (c2[a, None] * c2[None, b] + s2[a, None] * s2[None, b] > cos_max)
+
+    def count(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # neighbours of cols among rows
+        out = np.zeros(len(cols), np.int64)
+        rows = rows[np.argsort(xy[rows, 0], kind="stable")]
+        for i in range(0, len(rows), block):
+            x = xy[rows[i:i + block], 0]
+            reach = np.flatnonzero((xy[cols, 0] > x[0] - max_distance) & (xy[cols, 0] < x[-1] + max_distance))
+            out[reach] += close(rows[i:i + block], cols[reach]).sum(0)
+        return out
+
+    everyone = np.arange(len(points))
+    counts = count(everyone, everyone)
+    remaining = np.ones(len(points), bool)
+    clusters = []
+    while remaining.any():
+        idx = np.flatnonzero(remaining)
+        leader = idx[np.argmax(counts[idx])]  # the first of equals, as idx is sorted
+        members = idx[close(np.array([leader]), idx)[0]]
+        remaining[members] = False
+        rest = np.flatnonzero(remaining)
+        if rest.size:
+            counts[rest] -= count(members, rest)
+        clusters.append(members)
+    return clusters
 
 
 def _cluster_legs(samples, rows) -> list[dict]:
