@@ -99,9 +99,11 @@ def test_cached_log_joint_does_not_drift():
     raw = jax.jit(lambda k: jax.lax.scan(
         lambda s, kk: (tbb.inference.blackboard_step(kk, s, problem, jnp.ones(4), config)[0], None),
         tbb.inference.init_states(problem, tbb.Board.empty(4, 16), (4,), config), jax.random.split(k, 3000))[0])(jax.random.key(1))
-    full = jax.vmap(lambda b: tbb.log_joint(P, b, shapelets))(raw.board)
+    # Compiled: op by op, the recomputation compiled hundreds of small programs.
+    full = jax.jit(jax.vmap(lambda b: tbb.log_joint(P, b, shapelets)))(raw.board)
     np.testing.assert_allclose(raw.log_joint, full, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(raw.cause_sums, jax.vmap(lambda b: tbb.shapelet_cause_sums(P, b, shapelets))(raw.board), rtol=1e-9)
+    sums = jax.jit(jax.vmap(lambda b: tbb.shapelet_cause_sums(P, b, shapelets)))(raw.board)
+    np.testing.assert_allclose(raw.cause_sums, sums, rtol=1e-9)
     assert np.all(np.asarray(raw.board.num_legs) > 0)  # the run did change the boards
 
 
@@ -124,8 +126,8 @@ def test_caches_drift_little_in_float32_between_refreshes():
         jax.random.split(k, num_steps))[0])
     final = run(states, jax.random.key(2))
     assert final.log_joint.dtype == jnp.float32
-    exact = jax.vmap(lambda b: tbb.log_joint(params, b, shapelets))(final.board)
-    sums = jax.vmap(lambda b: tbb.shapelet_cause_sums(params, b, shapelets))(final.board)
+    exact = jax.jit(jax.vmap(lambda b: tbb.log_joint(params, b, shapelets)))(final.board)
+    sums = jax.jit(jax.vmap(lambda b: tbb.shapelet_cause_sums(params, b, shapelets)))(final.board)
     assert np.all(np.isfinite(np.asarray(exact)))
     assert np.abs(np.asarray(final.log_joint) - np.asarray(exact)).max() < 1e-3
     assert np.abs(np.log(np.asarray(final.cause_sums) / np.asarray(sums))).max() < 1e-3
