@@ -51,6 +51,8 @@ def cmd_map(args) -> int:
     from tactile_bb.plotting import montage
     from tactile_bb.sim.contacts import noise_preset
 
+    if args.resume and args.mode == "paper":
+        raise ValueError("--resume continues a fused map's rounds: it needs --mode fused")
     arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
     out = check_output_folder(args.out)
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
@@ -83,7 +85,11 @@ def cmd_map(args) -> int:
     from tactile_bb.plotting import fused_map_figure
 
     fused_settings = FusedSettings.fast() if args.fast else FusedSettings()
-    fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor)
+    checkpoint = out / "checkpoint"
+    if args.resume and (checkpoint / "fused.json").exists():
+        print(f"resuming the fused map from {checkpoint}", flush=True)
+    fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
+                              checkpoint=checkpoint, resume=args.resume)
     f = fused.metrics
     write_json(out / "map.json", {**fused.to_json(), "per_pose": result.map_tables()})
     write_json(out / "metrics.json", {**f, "per_pose": result.metrics})
@@ -227,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reports from the geometric contact model with --noise, or from simulated whisker strain "
                         "through the calibrated classifiers (--noise ignored)")
     p.add_argument("--fast", action="store_true", help="fewer chains and steps")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the fused map from OUT/checkpoint (saved after every round), bit for bit; "
+                        "without it a run starts afresh and replaces the checkpoint")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_map)
 
@@ -281,8 +290,10 @@ def main(argv=None) -> int:
     try:
         return args.fn(args)
     except ValueError as e:  # a bad argument or input, named in the message
+        from tactile_bb.checkpoint import CheckpointError
+
         print(f"tactile-bb: error: {e}", file=sys.stderr)
-        return 2
+        return 1 if isinstance(e, CheckpointError) else 2  # a checkpoint that cannot be resumed: a failure
     except OSError as e:
         where = f" ({e.filename})" if e.filename else ""
         print(f"tactile-bb: error: {e.strerror or e}{where}", file=sys.stderr)

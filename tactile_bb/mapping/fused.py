@@ -21,17 +21,20 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tactile_bb.checkpoint import Checkpoint, digest_of
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import geometric_ladder, rhat
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
-                                       rung_ordered_states, run_fused)
+                                       run_fused, run_jit, rung_ordered_states)
 from tactile_bb.mapping.per_pose import model_params, report_noise, simulate_reports
 from tactile_bb.mapping.stages import Stages
 from tactile_bb.mapping.scoring import distance_to_walls, heading_error, inside_walls, match_tables
@@ -289,9 +292,16 @@ def _wall_segments(run: FusedRun, model: ArenaModel) -> np.ndarray:
 
 def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: FusedSettings = FusedSettings(),
                       params: ModelParams | None = None, progress: bool = False,
-                      sensor: PhysicalSensor | None = None, robot: Robot = Robot()) -> FusedResult:
+                      sensor: PhysicalSensor | None = None, robot: Robot = Robot(),
+                      checkpoint: str | Path | None = None, resume: bool = False) -> FusedResult:
     """The fused map of ``arena`` from the paper's 400 poses, scored against it (the
-    reports are the per-pose experiment's for the same seed)."""
+    reports are the per-pose experiment's for the same seed).
+
+    With a ``checkpoint`` folder the run's full state (boards, caches, every sample and
+    count so far) is saved there after every round; with ``resume`` a run of the same
+    reports, settings, model and seed continues from the last round saved, and gives
+    the result of an uninterrupted run bit for bit (a checkpoint of anything else is
+    refused with ``CheckpointError``)."""
     stages = Stages("fused map", 4, progress)
     noise = report_noise(noise, sensor)
     params = matched_params(arena, noise, sensor) if params is None else params
@@ -315,8 +325,14 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     xy, theta = xy[touched], theta[touched]
     label = f"inference ({len(theta)} reports, {settings.num_rungs} x {settings.num_chains} chains)"
     stages.begin(label)
+    saved = None
+    if checkpoint is not None:
+        digest = digest_of("fused map", dataclasses.asdict(settings), dataclasses.asdict(params), int(seed),
+                           jax.tree.leaves(data))
+        saved = Checkpoint(checkpoint, "fused", digest)
     run = _sample_until_mixed(k_fused, model, data, settings, None,
-                              lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"))
+                              lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"),
+                              checkpoint=saved, resume=resume)
     stages.end("inference", run.states.log_joint)
     stages.begin("summary")
     tables, diagnostics = summarise(run, settings)
@@ -376,18 +392,50 @@ def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
 
 
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
-                        on_round=lambda index, rhat: None) -> FusedRun:
+                        on_round=lambda index, rhat: None, checkpoint: Checkpoint | None = None,
+                        resume: bool = False) -> FusedRun:
     """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
     so (one compiled run); ``on_round(rounds_done, rhat)`` hears of each further
-    round before it runs."""
-    run = _sample(key, model, data, settings, previous)
-    rounds = 1
+    round before it runs. Round ``r`` draws from ``fold_in(key, r)`` (round 0 from
+    ``key``), so the rounds saved to ``checkpoint`` and those run after a resume make
+    the same run."""
+    loaded = None
+    if checkpoint is not None and resume:
+        one_round = _run_like(model, data, settings, previous)
+
+        def like(rounds):  # the samples of every round so far, end to end
+            grown = lambda x: jax.ShapeDtypeStruct((rounds * x.shape[0],) + x.shape[1:], x.dtype)
+            return eqx.tree_at(lambda r: r.samples, one_round, jax.tree.map(grown, one_round.samples))
+
+        loaded = checkpoint.load(like)
+    if loaded is None:
+        run, rounds = _sample(key, model, data, settings, previous), 1
+        if checkpoint is not None:
+            checkpoint.save(run, rounds)
+    else:
+        run, rounds = loaded
     while stop_reason(counts := cold_table_counts(run), settings) is None:
         on_round(rounds, count_rhat(counts, settings.burn_in))
         more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run))
         run = concatenate_runs(run, more)
         rounds += 1
+        if checkpoint is not None:
+            checkpoint.save(run, rounds)
     return run
+
+
+def _run_like(model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:
+    """The structure, shapes and dtypes of one round's run (traced, not run): what a
+    checkpoint's leaves are read into."""
+    problem = FusedProblem(model, data)
+    config = fused_config(settings, model.params).for_model(model)
+    if previous is None:
+        empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, model.params)
+        previous = initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
+    ladder = jnp.asarray(geometric_ladder(settings.num_rungs, settings.beta_min))
+    swap_every = 10  # run_fused's default, which _sample keeps
+    return eqx.filter_eval_shape(run_jit, jax.random.key(0), problem, previous, ladder, settings.num_samples,
+                                 settings.thin, swap_every, config)
 
 
 def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:

@@ -1,0 +1,165 @@
+"""Checkpoints: a fused map stopped after a round resumes to the uninterrupted run's
+state bit for bit, and a checkpoint that cannot be resumed is named, never used."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tactile_bb.mapping.fused as fused_mapping
+from tactile_bb.checkpoint import Checkpoint, CheckpointError, digest_of
+from tactile_bb.cli import main
+from tactile_bb.files import strict_json
+from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
+from tactile_bb.sim.arena import random_arena
+
+ARENA = random_arena(1, 2, width=20, height=20)
+# Three rounds whatever the chains do, on 16 poses: the run's shapes stay small.
+SETTINGS = FusedSettings.fast(grid=(2, 2, 4), num_samples=20, thin=10, min_rounds=3, max_rounds=3)
+
+
+class Stopped(Exception):
+    pass
+
+
+def _scores(result):
+    """The map and its scores as strict JSON text (NaN, for a score with no match, as null)."""
+    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
+    return json.dumps(strict_json([result.tables, metrics]), sort_keys=True)
+
+
+def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypatch):
+    whole = run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "whole")
+    rounds = []
+    sample = fused_mapping._sample
+
+    def stop_in_the_third_round(*args, **kwargs):
+        if len(rounds) == 2:
+            raise Stopped  # as a kill would, after two rounds were saved
+        rounds.append(1)
+        return sample(*args, **kwargs)
+
+    monkeypatch.setattr(fused_mapping, "_sample", stop_in_the_third_round)
+    with pytest.raises(Stopped):
+        run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "cut")
+    assert json.loads((tmp_path / "cut" / "fused.json").read_text())["progress"] == 2
+    monkeypatch.setattr(fused_mapping, "_sample", sample)
+    resumed = run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "cut", resume=True)
+    # The full final state (boards, caches, every sample and count) is the same file.
+    assert sorted(p.name for p in (tmp_path / "cut").iterdir()) == ["fused.3.eqx", "fused.json"]
+    assert (tmp_path / "cut" / "fused.3.eqx").read_bytes() == (tmp_path / "whole" / "fused.3.eqx").read_bytes()
+    assert _scores(resumed) == _scores(whole)
+    assert whole.metrics["rounds"] == 3
+    # A finished run resumes to itself without sampling.
+    monkeypatch.setattr(fused_mapping, "_sample", lambda *a, **k: pytest.fail("a finished run sampled again"))
+    again = run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "cut", resume=True)
+    assert _scores(again) == _scores(whole)
+    # Another seed's run refuses the checkpoint.
+    with pytest.raises(CheckpointError, match="belongs to another run"):
+        run_fused_mapping(ARENA, "realistic", 1, SETTINGS, checkpoint=tmp_path / "cut", resume=True)
+
+
+def _saved(tmp_path):
+    tree = {"a": jnp.arange(6.0).reshape(2, 3), "b": jnp.array([True, False])}
+    checkpoint = Checkpoint(tmp_path, "run", digest_of({"seed": 0}, tree["a"]))
+    arrays = checkpoint.save(tree, 4)
+    return checkpoint, arrays, tree
+
+
+def test_a_checkpoint_round_trips_and_keeps_only_its_latest_arrays(tmp_path):
+    checkpoint, arrays, tree = _saved(tmp_path)
+    checkpoint.save(tree, 5)
+    assert not arrays.exists() and (tmp_path / "run.5.eqx").exists()
+    like = {"a": jnp.zeros((2, 3)), "b": jnp.zeros(2, bool)}
+    loaded, progress = checkpoint.load(like)
+    assert progress == 5
+    np.testing.assert_array_equal(loaded["a"], tree["a"])
+    np.testing.assert_array_equal(loaded["b"], tree["b"])
+    assert Checkpoint(tmp_path / "none", "run", checkpoint.digest).load(like) is None
+    # A run that grows gives its shapes as a function of the progress; a misfit is named.
+    grown = checkpoint.load(lambda progress: {"a": jnp.zeros((progress - 3, 3)), "b": jnp.zeros(2, bool)})
+    np.testing.assert_array_equal(grown[0]["a"], tree["a"])
+    with pytest.raises(CheckpointError, match="do not fit"):
+        checkpoint.load({"a": jnp.zeros((1, 3)), "b": jnp.zeros(2, bool)})
+    assert digest_of({"seed": 0}, tree["a"]) != digest_of({"seed": 0}, tree["a"] + 1e-12)
+
+
+@pytest.mark.parametrize("damage", ["flipped byte", "truncated", "missing arrays", "bad record", "other run"])
+def test_a_damaged_checkpoint_is_named_and_never_used(tmp_path, damage):
+    checkpoint, arrays, tree = _saved(tmp_path)
+    like = {"a": jnp.zeros((2, 3)), "b": jnp.zeros(2, bool)}
+    data = arrays.read_bytes()
+    if damage == "flipped byte":
+        arrays.write_bytes(data[:-3] + bytes([data[-3] ^ 1]) + data[-2:])
+        match = "corrupt or partial"
+    elif damage == "truncated":
+        arrays.write_bytes(data[: len(data) // 2])
+        match = "corrupt or partial"
+    elif damage == "missing arrays":
+        arrays.unlink()
+        match = "missing"
+    elif damage == "bad record":
+        checkpoint.record.write_text('{"digest": ')
+        match = "unreadable"
+    else:
+        checkpoint = Checkpoint(tmp_path, "run", digest_of({"seed": 1}, tree["a"]))
+        match = "belongs to another run"
+    with pytest.raises(CheckpointError, match=match) as err:
+        checkpoint.load(like)
+    assert str(tmp_path) in str(err.value)
+
+
+def test_resume_needs_the_fused_mode(tmp_path, capsys):
+    assert main(["map", "--mode", "paper", "--resume", "--out", str(tmp_path)]) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+_KILLED_MAP = """
+    import sys
+    from tactile_bb.cli import main
+from tactile_bb.files import strict_json
+    sys.exit(main(["map", "--arena", sys.argv[1], "--noise", "realistic", "--out", sys.argv[2]] + sys.argv[3:]))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
+    """SIGKILL once the first round's checkpoint is written, then ``--resume``: the
+    map and its scores are those of a run never killed."""
+    arena = tmp_path / "arena.json"
+    arena.write_text(json.dumps(ARENA.to_json()))
+
+    def cli(out, *extra):
+        return subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_MAP), str(arena), str(out), *extra],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    with cli(tmp_path / "whole") as whole:
+        assert whole.wait() == 0, whole.stderr.read()[-3000:]
+    with cli(tmp_path / "cut") as cut:
+        record = tmp_path / "cut" / "checkpoint" / "fused.json"
+        while cut.poll() is None and not record.exists():
+            time.sleep(0.05)
+        assert cut.poll() is None, "the run ended before it could be killed"
+        os.kill(cut.pid, signal.SIGKILL)
+        cut.wait()
+    with cli(tmp_path / "cut", "--resume") as resumed:
+        out, err = resumed.communicate()
+        assert resumed.returncode == 0, err[-3000:]
+    assert "resuming the fused map" in out
+    for name in ("map.json", "metrics.json"):
+        a = json.loads((tmp_path / "whole" / name).read_text())
+        b = json.loads((tmp_path / "cut" / name).read_text())
+        for d in (a, b):
+            d.pop("runtime_s", None), d.pop("stage_s", None), d.pop("stage_compile_s", None)
+            if "per_pose" in d and isinstance(d["per_pose"], dict):
+                for k in ("runtime_s", "stage_s", "stage_compile_s"):
+                    d["per_pose"].pop(k, None)
+        assert a == b, name
