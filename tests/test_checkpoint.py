@@ -124,7 +124,6 @@ def test_resume_needs_the_fused_mode(tmp_path, capsys):
 _KILLED_MAP = """
     import sys
     from tactile_bb.cli import main
-from tactile_bb.files import strict_json
     sys.exit(main(["map", "--arena", sys.argv[1], "--noise", "realistic", "--out", sys.argv[2]] + sys.argv[3:]))
 """
 
@@ -137,29 +136,37 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
     arena = tmp_path / "arena.json"
     arena.write_text(json.dumps(ARENA.to_json()))
 
-    def cli(out, *extra):
-        return subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_MAP), str(arena), str(out), *extra],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def cli(out, *extra):  # output to files: a full pipe would stall the child
+        log = open(tmp_path / f"{out.name}{'-resumed' if extra else ''}.log", "w+")
+        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_MAP), str(arena), str(out), *extra],
+                                stdout=log, stderr=subprocess.STDOUT, text=True)
+        return proc, log
 
-    with cli(tmp_path / "whole") as whole:
-        assert whole.wait() == 0, whole.stderr.read()[-3000:]
-    with cli(tmp_path / "cut") as cut:
-        record = tmp_path / "cut" / "checkpoint" / "fused.json"
-        while cut.poll() is None and not record.exists():
-            time.sleep(0.05)
-        assert cut.poll() is None, "the run ended before it could be killed"
-        os.kill(cut.pid, signal.SIGKILL)
-        cut.wait()
-    with cli(tmp_path / "cut", "--resume") as resumed:
-        out, err = resumed.communicate()
-        assert resumed.returncode == 0, err[-3000:]
+    def finish(proc, log):
+        code = proc.wait()
+        log.seek(0)
+        text = log.read()
+        log.close()
+        assert code == 0, text[-3000:]
+        return text
+
+    finish(*cli(tmp_path / "whole"))
+    cut, log = cli(tmp_path / "cut")
+    record = tmp_path / "cut" / "checkpoint" / "fused.json"
+    while cut.poll() is None and not record.exists():
+        time.sleep(0.05)
+    assert cut.poll() is None, "the run ended before it could be killed"
+    os.kill(cut.pid, signal.SIGKILL)
+    cut.wait()
+    log.close()
+    out = finish(*cli(tmp_path / "cut", "--resume"))
     assert "resuming the fused map" in out
     for name in ("map.json", "metrics.json"):
-        a = json.loads((tmp_path / "whole" / name).read_text())
-        b = json.loads((tmp_path / "cut" / name).read_text())
-        for d in (a, b):
-            d.pop("runtime_s", None), d.pop("stage_s", None), d.pop("stage_compile_s", None)
-            if "per_pose" in d and isinstance(d["per_pose"], dict):
-                for k in ("runtime_s", "stage_s", "stage_compile_s"):
-                    d["per_pose"].pop(k, None)
-        assert a == b, name
+        whole_json, cut_json = (_without_times(json.loads((tmp_path / run / name).read_text())) for run in ("whole", "cut"))
+        assert whole_json == cut_json, name
+
+
+def _without_times(record: dict) -> dict:
+    """A result file without its timings (the only fields a resumed run may change)."""
+    return {k: _without_times(v) if isinstance(v, dict) and k == "per_pose" else v
+            for k, v in record.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
