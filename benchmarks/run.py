@@ -457,6 +457,28 @@ def bench_fused_moves(quick):
     return rows
 
 
+def bench_explore(quick):
+    """One exploration decision on ``random_arena(1)`` (the 15 x 15 x 4 pose grid):
+    the fused map's update after a whisk plus the scoring of every candidate, the
+    median over a run of whisks after a first run that compiled; per policy, and
+    the corrected policy's two parts."""
+    from tactile_bb.exploration.loop import Explorer, ExploreSettings
+    from tactile_bb.sim.arena import random_arena
+
+    poses = 10 if quick else 40
+    explorer = Explorer(random_arena(1), "realistic", 1, ExploreSettings(num_poses=poses))
+    rows = []
+    for policy in ("corrected", "paper"):
+        explorer.run(policy, jax.random.key(0))  # compiles
+        out = explorer.run(policy, jax.random.key(1))
+        update, score = np.median(out["update_s"]), np.median(out["score_s"])
+        name = "explore_decision" if policy == "corrected" else f"explore_decision_{policy}"
+        rows.append((name, poses, float(np.median(np.add(out["update_s"], out["score_s"]))), "s"))
+        if policy == "corrected":
+            rows += [("explore_update", poses, float(update), "s"), ("explore_score", poses, float(score), "s")]
+    return rows
+
+
 def physics_inputs(batch, steps):
     """A post pressed across the whisker at a per-run depth: every run in contact."""
     from tactile_bb.sim.physics import planar_quat
@@ -510,6 +532,7 @@ BENCHES = {
     "fused_map": bench_fused_map,
     "fused_moves": bench_fused_moves,
     "physics": bench_physics,
+    "explore": bench_explore,
 }
 
 

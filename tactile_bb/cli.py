@@ -162,6 +162,34 @@ def cmd_ablation(args) -> int:
     return 0
 
 
+def cmd_explore(args) -> int:
+    from tactile_bb.exploration.experiment import run_exploration_experiment
+    from tactile_bb.exploration.loop import POLICIES, ExploreSettings
+    from tactile_bb.files import check_output_folder
+    from tactile_bb.plotting import plot_exploration
+    from tactile_bb.sim.contacts import noise_preset
+
+    noise = _noise(args.noise)
+    noise_preset(noise)
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()] if args.policies else list(POLICIES)
+    if args.arenas < 1:
+        raise ValueError(f"--arenas must be >= 1, got {args.arenas}")
+    settings = ExploreSettings.fast() if args.fast else ExploreSettings()
+    if args.poses is not None:
+        settings = ExploreSettings(**{**{f: getattr(settings, f) for f in settings.__dataclass_fields__},
+                                      "num_poses": args.poses})
+    out = check_output_folder(args.out)
+    summary = run_exploration_experiment(args.arenas, out, policies, noise, settings)
+    plot_exploration(summary, out / "explore.png")
+    for policy, entry in summary["policies"].items():
+        reach = summary.get("poses_to_random_final_f1", {}).get(policy)
+        print(f"{policy:10s} final F1 {entry['final_f1_mean']:.3f} +- {entry['final_f1_std']:.3f}, "
+              f"poses to random's final F1: {'never' if reach is None else reach}, "
+              f"decision {entry['median_update_s'] + entry['median_score_s']:.2f} s")
+    print(f"wrote {out / 'explore.json'} and explore.png")
+    return 0
+
+
 def cmd_arena(args) -> int:
     from tactile_bb.sim.arena import paper_arena, random_arena, save_arena
 
@@ -254,6 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default="", help="comma-separated subset of paper,no_walls,no_free_space,nearest_side,all")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_ablation)
+
+    p = sub.add_parser("explore", help="closed-loop exploration: random, coverage, the paper's entropy and ours, "
+                                       "on random arenas (resumable)")
+    p.add_argument("--arenas", type=int, default=20, help="random six-table arenas")
+    p.add_argument("--poses", type=int, default=None, help="whisks per run (default 200)")
+    p.add_argument("--policies", default="", help="comma-separated subset of random,coverage,paper,corrected")
+    p.add_argument("--noise", default="realistic", help="noiseless | realistic | noisy | 'sigma_r,sigma_theta'")
+    p.add_argument("--fast", action="store_true", help="fewer chains and steps, 12 poses")
+    p.add_argument("--out", required=True)
+    p.set_defaults(fn=cmd_explore)
 
     p = sub.add_parser("physics-dataset", help="simulate whisker strain datasets (MuJoCo)")
     p.add_argument("--kind", choices=("radial", "orientation"), required=True)

@@ -161,3 +161,24 @@ def plot_ablation(rows, path=None, scores=("f1", "phantoms")):
     if path is not None:
         save_figure(fig, path)
     return fig
+
+
+def plot_exploration(summary: dict, path=None):
+    """The fused map's F1 against the number of poses visited, per policy (mean over
+    arenas, the band one standard deviation), with random's final F1 marked."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for policy, entry in summary["policies"].items():
+        mean, std = np.asarray(entry["mean_f1"]), np.asarray(entry["std_f1"])
+        poses = np.arange(1, len(mean) + 1)
+        ax.plot(poses, mean, label=f"{policy} ({entry['arenas']} arenas)")
+        ax.fill_between(poses, mean - std, mean + std, alpha=0.15)
+    if summary.get("random_final_f1") is not None:
+        ax.axhline(summary["random_final_f1"], color="0.5", lw=0.8, ls="--", label="random's final F1")
+    ax.set_xlabel("poses visited")
+    ax.set_ylabel("fused-map F1")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    if path is not None:
+        save_figure(fig, path)
+    return fig

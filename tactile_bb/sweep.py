@@ -62,14 +62,15 @@ def _load_run(path: Path, digest: str):
 
 
 def run_sweep(arena, noises, seeds, out: str | Path, settings=MappingSettings(),
-              progress: bool = True, run=run_mapping, poll_s: float = 1.0, columns=COLUMNS) -> list[dict]:
+              progress: bool = True, run=run_mapping, poll_s: float = 1.0, columns=COLUMNS, wait: bool = True) -> list[dict]:
     """Compute every (noise, seed) of this sweep not yet under ``out``; return all rows.
 
     ``arena`` is an ``Arena`` or a function ``seed -> Arena`` (a random arena per seed);
     ``run(arena, noise, seed, settings)`` gives a result with ``metrics`` (the
     per-pose experiment by default; ``settings`` is any dataclass), whose ``columns``
     make the rows. Configurations another live process has claimed are waited for,
-    not recomputed."""
+    not recomputed; with ``wait=False`` they are left out of the rows instead (and
+    ``sweep.csv`` is not rebuilt), so that a caller can do other work first."""
     out = Path(out)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
@@ -106,6 +107,8 @@ def run_sweep(arena, noises, seeds, out: str | Path, settings=MappingSettings(),
                 else:
                     rows[i] = row
                     bar.update()
+            if waiting and not wait:
+                return [rows[i] for i in range(len(configs)) if i in rows]
             if waiting:
                 time.sleep(poll_s)  # a claim whose owner died is retaken by claim() on the next pass
             pending = waiting

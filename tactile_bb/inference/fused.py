@@ -534,6 +534,13 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
 run_jit = eqx.filter_jit(_run)
 
 
+@eqx.filter_jit
+def _refresh_all(problem: FusedProblem, states: FusedState, config: FusedConfig) -> FusedState:
+    # Compiled once per shape: a jit of a fresh lambda at every call compiled anew at
+    # every round of a run and every update of the incremental map (about 3 s each).
+    return jax.vmap(lambda s: refresh(problem, s, config))(states)
+
+
 def initial_states(problem: FusedProblem, arena: ArenaBoard, num_rungs: int, num_chains: int,
                    config: FusedConfig) -> FusedState:
     """``num_rungs * num_chains`` chains at ``arena`` (state rows rung-major)."""
@@ -575,5 +582,5 @@ def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladd
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     config = config.for_model(problem.model)
     # States from another run are re-evaluated against this run's data.
-    states = jax.jit(jax.vmap(lambda s: refresh(problem, s, config)))(states)
+    states = _refresh_all(problem, states, config)
     return run_jit(key, problem, states, ladder, int(num_samples), int(thin), int(swap_every), config)

@@ -164,12 +164,15 @@ def arena_domain(poses: np.ndarray, robot: Robot, table_size) -> np.ndarray:
     return np.array([lo[0], hi[0], lo[1], hi[1]])
 
 
-def free_space(contacts, poses: np.ndarray, robot: Robot, domain, upto: int | None = None):
-    """The free-space raster of the first ``upto`` poses (all by default): every
-    whisker's free sweep. The robot's body is left out: the paper's pose grid ignores
-    obstacles, so a body may stand where a leg is."""
+def free_space(contacts, poses: np.ndarray, robot: Robot, domain, upto: int | None = None, which=None):
+    """The free-space raster of the first ``upto`` poses (all by default), or of the
+    poses ``which`` (indices or a mask ``[P]``): every whisker's free sweep. The robot's
+    body is left out: the paper's pose grid ignores obstacles, so a body may stand
+    where a leg is."""
     upto = poses.shape[0] if upto is None else upto
-    start, end = jax.tree.map(lambda x: x[:upto], contacts).swept_segments()
+    which = np.arange(upto) if which is None else np.asarray(which)
+    # Sliced on the host: slices of device arrays compile one program per length.
+    start, end = jax.tree.map(lambda x: np.asarray(x)[which], contacts).swept_segments()
     return rasterise_free_space(start, end, domain)
 
 
@@ -492,7 +495,11 @@ class FusedMapper:
         self.domain = arena_domain(self.poses, robot, arena.table_size)
         self.states = None
         self.run = None
+        self.data = None
         self.updates = 0
+        self._rasterised = np.zeros(self.poses.shape[0], bool)  # poses whose sweeps the raster holds
+        self._free = None
+        self._free_raster = None
         # One capacity for every update: the fullest cell of the whole trajectory.
         self.capacity = build_grid(self.xy, self.touched.reshape(-1), self.domain, self.model.cell)[0].cells.shape[2]
 
@@ -501,13 +508,35 @@ class FusedMapper:
         ``run_fused_mapping`` does; ``max_rounds=1`` makes each update one round)."""
         if not 0 < upto <= self.poses.shape[0]:
             raise ValueError(f"upto must lie in [1, {self.poses.shape[0]}], got {upto}")
-        mask = np.zeros(self.touched.shape, bool)
-        mask[:upto] = self.touched[:upto]
-        free = free_space(self.contacts, self.poses, self.robot, self.domain, upto)
-        data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), free, self.domain, self.model.cell, self.capacity)
+        visited = np.zeros(self.poses.shape[0], bool)
+        visited[:upto] = True
+        return self.update_visited(visited)
+
+    def update_visited(self, visited) -> FusedRun:
+        """Run the chains on the data of the poses ``visited`` (a mask ``[P]``), in any
+        order along the trajectory: what an exploring robot has seen. The free space
+        of poses seen before is kept, so a step costs the new poses' sweeps."""
+        visited = np.asarray(visited)
+        if visited.shape != self.poses.shape[:1] or visited.dtype != bool or not visited.any():
+            raise ValueError(f"visited must be a boolean mask [{self.poses.shape[0]}] with a pose in it, "
+                             f"got dtype {visited.dtype} and shape {visited.shape}")
+        fresh = visited & ~self._rasterised
+        if fresh.any():
+            raster = free_space(self.contacts, self.poses, self.robot, self.domain, which=np.flatnonzero(fresh))
+            self._free = raster.free if self._free is None else self._free | raster.free
+            self._free_raster = eqx.tree_at(lambda f: f.free, raster, self._free)
+            self._rasterised = self._rasterised | visited
+        elif (~visited & self._rasterised).any():  # poses forgotten: start the raster over
+            self._rasterised[:] = False
+            self._free = None
+            return self.update_visited(visited)
+        mask = self.touched & visited[:, None]
+        data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
+                             self.capacity)
         key = jax.random.fold_in(self.key, self.updates)
         self.run = _sample_until_mixed(key, self.model, data, self.settings, self.states)
         self.states = rung_ordered_states(self.run)
+        self.data = data
         self.updates += 1
         return self.run
 
