@@ -589,7 +589,14 @@ def write_results(new_rows, device):
         for r in dev_rows:
             lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} | {r['date']} |")
         by = {(r["name"], r["batch"]): r["value"] for r in dev_rows}
-        same_run = {(r["name"], r["batch"]): r["value"] for r in dev_rows if r["date"] == newest["date"]}
+        # Baseline ratios only between rows of one day's run: a later run of other rows
+        # must not hide them, nor pair them with rows of another day.
+        same_run = {}
+        for day in sorted({r["date"] for r in dev_rows}, reverse=True):
+            rows_of_day = {(r["name"], r["batch"]): r["value"] for r in dev_rows if r["date"] == day}
+            if baseline_ratios(rows_of_day):
+                same_run = rows_of_day
+                break
         ratios = []
         for n in (1, 64, 1024, 8192):
             if ("logdensity_local", n) in by and ("logdensity_full", n) in by:

@@ -12,11 +12,13 @@ targets name.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from tactile_bb.exploration.loop import POLICIES, Explorer, ExploreSettings, poses_to_reach
 from tactile_bb.files import write_json
@@ -43,15 +45,17 @@ def _arena(index: int):
     return random_arena(index, 6)
 
 
-_explorers: dict = {}
+@functools.lru_cache(maxsize=1)
+def _explorer(arena, noise, seed: int, settings: ExploreSettings) -> Explorer:
+    """One arena's world (reports, pose graph), kept for the next policy's run."""
+    return Explorer(arena, noise, seed, settings)
 
 
 def _run(arena, noise, seed, run: PolicyRun) -> _Result:
-    key = (seed, str(noise), run.settings)
-    if key not in _explorers:  # one arena's world serves every policy
-        _explorers.clear()
-        _explorers[key] = Explorer(arena, noise, seed, run.settings)
-    out = _explorers[key].run(run.policy, jax.random.key(seed))
+    with tqdm(total=run.settings.num_poses - 1, desc=f"{run.policy} on arena {seed}", leave=False,
+              disable=None) as bar:  # off where stderr is no terminal
+        out = _explorer(arena, noise, seed, run.settings).run(run.policy, jax.random.key(seed),
+                                                              progress=lambda n: bar.update())
     metrics = dict(out, final_f1=out["f1"][-1], f1_curve=out["f1"],
                    median_update_s=float(np.median(out["update_s"])) if out["update_s"] else None,
                    median_score_s=float(np.median(out["score_s"])) if out["score_s"] else None)
