@@ -498,7 +498,6 @@ class FusedMapper:
         self.data = None
         self.updates = 0
         self._rasterised = np.zeros(self.poses.shape[0], bool)  # poses whose sweeps the raster holds
-        self._free = None
         self._free_raster = None
         # One capacity for every update: the fullest cell of the whole trajectory.
         self.capacity = build_grid(self.xy, self.touched.reshape(-1), self.domain, self.model.cell)[0].cells.shape[2]
@@ -523,12 +522,13 @@ class FusedMapper:
         fresh = visited & ~self._rasterised
         if fresh.any():
             raster = free_space(self.contacts, self.poses, self.robot, self.domain, which=np.flatnonzero(fresh))
-            self._free = raster.free if self._free is None else self._free | raster.free
-            self._free_raster = eqx.tree_at(lambda f: f.free, raster, self._free)
+            if self._free_raster is not None:
+                raster = eqx.tree_at(lambda f: f.free, raster, self._free_raster.free | raster.free)
+            self._free_raster = raster
             self._rasterised = self._rasterised | visited
         elif (~visited & self._rasterised).any():  # poses forgotten: start the raster over
             self._rasterised[:] = False
-            self._free = None
+            self._free_raster = None
             return self.update_visited(visited)
         mask = self.touched & visited[:, None]
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
