@@ -91,7 +91,8 @@ def pytest_terminal_summary(terminalreporter):
     for accounts in workers:
         by_test.update(accounts["cpu_by_test"])
         compile_by_test.update(accounts["compile_by_test"])
-    top = sorted(by_test.items(), key=lambda kv: -kv[1])[:25]
+    # TACTILE_BB_TEST_CPU_TOP=0 lists every test.
+    top = sorted(by_test.items(), key=lambda kv: -kv[1])[:int(os.environ.get("TACTILE_BB_TEST_CPU_TOP", "25")) or None]
     if top:
         terminalreporter.write_line("CPU time of the costliest tests (s, setup and subprocesses included), and the "
                                     "wall time its process spent compiling in them:")

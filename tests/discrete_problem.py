@@ -32,7 +32,6 @@ def make_problem(params=None):
 def board_arrays(table_idx, legs, problem):
     """Board from table candidate indices and legs (pose_idx, parent_slot, corner)."""
     tc, lc = np.asarray(problem.table_candidates), np.asarray(problem.leg_candidates)
-    board = tbb.Board.empty(MAX_TABLES, MAX_LEGS, problem.params)
     tp = np.zeros((MAX_TABLES, 3)); ta = np.zeros(MAX_TABLES, bool)
     lp = np.zeros((MAX_LEGS, 3)); la = np.zeros(MAX_LEGS, bool)
     par = np.full(MAX_LEGS, -1, np.int32); cor = np.full(MAX_LEGS, -1, np.int32)

@@ -67,17 +67,18 @@ def _check(num_chains, num_steps, burn_in, num_importance, seed):
 
 
 def test_structure_frequencies_match_the_continuous_answer():
-    problem, p, se = _check(num_chains=1000, num_steps=4000, burn_in=1000, num_importance=400_000, seed=0)
-    # The comparison has power: the paper's Gibbs rule, which ignores proposal
-    # densities, is far from the same answer at beta = 1.
-    paper = _structure_sampler(problem, SamplerConfig(acceptance="paper"), 1000, 4000)(1.0, 10)[:, 1000:]
-    worst = max(abs(z) for _, _, z in z_scores(paper, p[0], se[0]))
-    assert worst > 3 * Z, worst
+    _check(num_chains=500, num_steps=1500, burn_in=500, num_importance=200_000, seed=0)
 
 
 @pytest.mark.slow
 def test_structure_frequencies_match_the_continuous_answer_long():
-    _check(num_chains=2000, num_steps=12000, burn_in=2000, num_importance=2_000_000, seed=1)
+    problem, p, se = _check(num_chains=2000, num_steps=12000, burn_in=2000, num_importance=2_000_000, seed=1)
+    # The comparison has power: the paper's Gibbs rule, which ignores proposal
+    # densities, is far from the same answer at beta = 1 (worst |z| 27 at 500 chains
+    # of 1 500 steps).
+    paper = _structure_sampler(problem, SamplerConfig(acceptance="paper"), 1000, 4000)(1.0, 10)[:, 1000:]
+    worst = max(abs(z) for _, _, z in z_scores(paper, p[0], se[0]))
+    assert worst > 3 * Z, worst
 
 
 # Compiled once for the loops below (op by op, each compiled hundreds of small programs).

@@ -420,3 +420,22 @@ def test_incremental_map_equals_the_batch_map_in_distribution():
         b = np.array([m[score] for m in incremental])
         spread = max(a.std() + b.std(), 0.02 if score == "f1" else 0.01)
         assert abs(a.mean() - b.mean()) <= 2 * spread, (score, a, b)
+
+
+def test_the_mappers_free_space_follows_the_poses_it_is_given():
+    # Grown pose by pose, shrunk, and grown and shrunk at once: always the raster of
+    # exactly the poses given (a forgotten pose's sweeps must not linger).
+    from tactile_bb.mapping.fused import FusedMapper, free_space
+
+    mapper = FusedMapper(random_arena(1, 2, width=20, height=20), "realistic", 0, FusedSettings.fast(grid=(3, 3, 2)))
+    count = mapper.poses.shape[0]
+    rng = np.random.default_rng(0)
+    masks = [np.arange(count) < 3, np.arange(count) < 7, np.arange(count) == 5]
+    masks.append(rng.uniform(size=count) < 0.5)
+    masks.append(~masks[-1])
+    for visited in masks:
+        got = mapper.free_space_of(visited).free
+        want = free_space(mapper.contacts, mapper.poses, mapper.robot, mapper.domain, which=np.flatnonzero(visited)).free
+        np.testing.assert_array_equal(got, want)
+    assert np.asarray(got).any() and not np.array_equal(got, free_space(
+        mapper.contacts, mapper.poses, mapper.robot, mapper.domain, which=np.arange(count)).free)

@@ -22,8 +22,8 @@ def scenes(n, seed=0, **kw):
 
 def test_log_joint_matches_reference_on_200_boards():
     cases = scenes(200, seed=0, max_tables=6, max_legs=24, extent=8.0)
-    boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in cases])
-    shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in cases])
+    boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in cases])
+    shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in cases])
     got = np.asarray(tbb.evaluate_log_joint(P, boards, shapelets))
     want = np.array([reference_log_joint(P, b, s) for b, s in cases])
     assert got.dtype == np.float64
@@ -136,14 +136,16 @@ def _random_leg_change(rng, board):
 def test_delta_leg_equals_difference_of_full_log_joints():
     rng = np.random.default_rng(11)
     dl = jax.jit(tbb.delta_leg)
+    # Compiled: op by op, each scene's sums and edit ran hundreds of small programs.
+    cause_sums, edit = jax.jit(tbb.shapelet_cause_sums), jax.jit(set_leg)
     for board, shapelets in scenes(150, seed=12, max_tables=6, max_legs=24, extent=6.0):
         j, new = _random_leg_change(rng, board)
-        sums = tbb.shapelet_cause_sums(P, board, shapelets)
+        sums = cause_sums(P, board, shapelets)
         delta, new_sums = dl(P, board, shapelets, sums, j, new)
-        after = set_leg(board, j, new)
+        after = edit(board, j, new)
         want = float(lj(P, after, shapelets)) - float(lj(P, board, shapelets))
         assert float(delta) == pytest.approx(want, rel=1e-9, abs=1e-9)
-        np.testing.assert_allclose(new_sums, tbb.shapelet_cause_sums(P, after, shapelets), rtol=1e-9)
+        np.testing.assert_allclose(new_sums, cause_sums(P, after, shapelets), rtol=1e-9)
 
 
 def test_delta_table_birth_death_move_equals_full_difference():
@@ -221,8 +223,8 @@ def test_per_report_spreads_match_the_reference_and_the_models_own():
     without any."""
     rng = np.random.default_rng(11)
     cases = [(b, _with_spreads(s, rng)) for b, s in scenes(30, seed=7, max_tables=6, max_legs=24, extent=8.0)]
-    boards = jax.tree.map(lambda *x: jnp.stack(x), *[b for b, _ in cases])
-    shapelets = jax.tree.map(lambda *x: jnp.stack(x), *[s for _, s in cases])
+    boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in cases])
+    shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in cases])
     got = np.asarray(tbb.evaluate_log_joint(P, boards, shapelets))
     np.testing.assert_allclose(got, [reference_log_joint(P, b, s) for b, s in cases], rtol=1e-9, atol=0)
     plain = eqx.tree_at(lambda s: s.sigma, shapelets, None)

@@ -52,18 +52,28 @@ _MAP_ON_DEVICES = """
 """
 
 
+def _map_on(count: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(_MAP_ON_DEVICES), str(count)],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    run = json.loads(out.stdout.strip().splitlines()[-1])
+    assert run["devices"] == count
+    return run
+
+
+@pytest.fixture(scope="module")
+def one_device():
+    run = _map_on(1)
+    assert np.any(run["active"]), "the run should find some tables"
+    return run
+
+
+# What the README claims: the split of a batch over devices changes no number, the
+# polished tables and the scores included. Two devices (the 2-core CI machine's split)
+# run in the suite, four (a padded batch) with -m slow.
 @pytest.mark.timeout(900)
-def test_results_are_bit_identical_on_one_two_and_four_cpu_devices():
-    # What the README claims: the split of a batch over devices changes no number, the
-    # polished tables and the scores included.
-    runs = {}
-    for count in (1, 2, 4):
-        out = subprocess.run([sys.executable, "-c", textwrap.dedent(_MAP_ON_DEVICES), str(count)],
-                             capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr[-3000:]
-        runs[count] = json.loads(out.stdout.strip().splitlines()[-1])
-        assert runs[count]["devices"] == count
-    assert np.any(runs[1]["active"]), "the run should find some tables"
-    for count in (2, 4):
-        for key in ("tables", "raw", "active", "metrics", "log_joint"):
-            assert runs[count][key] == runs[1][key], (count, key)
+@pytest.mark.parametrize("count", [2, pytest.param(4, marks=pytest.mark.slow)])
+def test_results_are_bit_identical_on_one_two_and_four_cpu_devices(one_device, count):
+    run = _map_on(count)
+    for key in ("tables", "raw", "active", "metrics", "log_joint"):
+        assert run[key] == one_device[key], (count, key)

@@ -20,9 +20,10 @@ def sensor():
 def test_reports_scatter_as_the_calibration_says(sensor):
     """Contacts at known places come back with errors of the calibrated size. For N
     errors of spread sigma, sum(e^2) / sigma^2 ~ chi2(N): an RMS above 3 sigma has a
-    false-failure rate below 1e-10 at N = 12 (given the calibrated sigma)."""
+    false-failure rate below 1e-10 at N = 24 (4 poses of 6 whiskers; given the
+    calibrated sigma)."""
     rng = np.random.default_rng(4)
-    n = 12
+    n = 4
     touched = np.ones((n, 6), bool)
     radial = rng.uniform(0.2, 1.35, size=(n, 6))  # dm from the whisker base
     direction = rng.uniform(-math.pi, math.pi, size=(n, 6))

@@ -49,6 +49,12 @@ def _check_structures(backend, num_chains, num_steps, burn_in, num_importance, s
 
 
 def test_numpy_baseline_matches_the_continuous_answer():
+    _check_structures("numpy", num_chains=8, num_steps=3_000, burn_in=500, num_importance=100_000, seed=3,
+                      min_probability=0.02)
+
+
+@pytest.mark.slow
+def test_numpy_baseline_matches_the_continuous_answer_long():
     _check_structures("numpy", num_chains=16, num_steps=6_000, burn_in=1_000, num_importance=200_000, seed=3,
                       min_probability=0.02)
 

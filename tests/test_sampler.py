@@ -24,7 +24,7 @@ FALSE_FAILURE = 1e-3  # per statistical test, at the fixed seeds below
 
 def _visit_counts(result, problem):
     counts = {}
-    boards = result.states.board
+    boards = jax.tree.map(np.asarray, result.states.board)  # sliced per chain: not op by op
     for i in range(boards.table_pose.shape[0]):
         key = canonical_from_board(jax.tree.map(lambda x: x[i], boards), problem)
         counts[key] = counts.get(key, 0) + 1
@@ -47,25 +47,37 @@ def _tv(counts, posterior, n):
     return 0.5 * sum(abs(counts.get(k, 0) / n - posterior.get(k, 0.0)) for k in set(counts) | set(posterior))
 
 
-def test_rjmcmc_matches_enumerated_posterior_and_paper_rule_does_not():
-    """Independent final states of 2 000 chains against the exact P^0.5 over every
-    board of <= 2 tables and <= 3 legs on a discretised pose set."""
-    beta, num_chains = 0.5, 2000
+def _check_enumerated_posterior(num_chains, num_steps, paper_contrast):
+    """Independent final states of ``num_chains`` chains against the exact P^0.5 over
+    every board of <= 2 tables and <= 3 legs on a discretised pose set."""
+    beta = 0.5
     problem = make_problem()
     config = SamplerConfig(refresh_every=100)
     posterior = enumerate_posterior(problem, config, beta)
     empty = tbb.Board.empty(MAX_TABLES, MAX_LEGS)
-    schedule = jnp.full(3000, beta)
+    schedule = jnp.full(num_steps, beta)
     exact = anneal(jax.random.key(0), problem, empty, schedule, num_chains, config)
     counts = _visit_counts(exact, problem)
     p_value, bins = _chi_square(counts, posterior, num_chains)
     assert bins >= 10
     assert p_value > FALSE_FAILURE, f"chi-square p={p_value:.2e} over {bins} bins"
+    if not paper_contrast:
+        return
     paper = anneal(jax.random.key(0), problem, empty, schedule, num_chains, SamplerConfig(acceptance="paper", refresh_every=100))
     tv_exact, tv_paper = _tv(counts, posterior, num_chains), _tv(_visit_counts(paper, problem), posterior, num_chains)
     print(f"total variation from the exact posterior: rjmcmc {tv_exact:.3f}, paper rule {tv_paper:.3f}")
     # The paper's Gibbs rule ignores proposal densities; it lands far from P^beta.
     assert tv_paper > 3 * tv_exact
+
+
+def test_rjmcmc_matches_enumerated_posterior():
+    # 500 steps from the empty board: 3 of 3 seeds at 400 steps gave p > 0.4 (18 bins).
+    _check_enumerated_posterior(num_chains=1000, num_steps=500, paper_contrast=False)
+
+
+@pytest.mark.slow
+def test_rjmcmc_matches_enumerated_posterior_and_paper_rule_does_not():
+    _check_enumerated_posterior(num_chains=2000, num_steps=3000, paper_contrast=True)
 
 
 def test_same_key_same_result_and_compiles_once_for_any_schedule_length():
@@ -179,6 +191,7 @@ def _fixed_structure_scene():
     return board, tbb.Shapelets.from_list(rows[:6])
 
 
+@pytest.mark.slow
 def test_table_pose_marginal_matches_emcee():
     """Structure fixed (pose moves only): our walk moves and emcee sample the same
     15-dimensional density; table-pose means agree within 4 combined MCSEs."""
@@ -227,6 +240,7 @@ def test_table_pose_marginal_matches_emcee():
         assert abs(a.mean() - b.mean()) < 4 * math.hypot(mcse_a, mcse_b), (d, a.mean(), b.mean(), mcse_a, mcse_b)
 
 
+@pytest.mark.slow
 def test_map_recovers_clean_table_in_95_of_100_seeds():
     """Noiseless shapelets from three legs: the best of 16 annealed chains finds the
     table within sigma_p and 0.05 rad (modulo its half-turn symmetry)."""

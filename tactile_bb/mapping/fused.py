@@ -519,17 +519,7 @@ class FusedMapper:
         if visited.shape != self.poses.shape[:1] or visited.dtype != bool or not visited.any():
             raise ValueError(f"visited must be a boolean mask [{self.poses.shape[0]}] with a pose in it, "
                              f"got dtype {visited.dtype} and shape {visited.shape}")
-        fresh = visited & ~self._rasterised
-        if fresh.any():
-            raster = free_space(self.contacts, self.poses, self.robot, self.domain, which=np.flatnonzero(fresh))
-            if self._free_raster is not None:
-                raster = eqx.tree_at(lambda f: f.free, raster, self._free_raster.free | raster.free)
-            self._free_raster = raster
-            self._rasterised = self._rasterised | visited
-        elif (~visited & self._rasterised).any():  # poses forgotten: start the raster over
-            self._rasterised[:] = False
-            self._free_raster = None
-            return self.update_visited(visited)
+        self.free_space_of(visited)
         mask = self.touched & visited[:, None]
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
                              self.capacity)
@@ -539,6 +529,22 @@ class FusedMapper:
         self.data = data
         self.updates += 1
         return self.run
+
+    def free_space_of(self, visited):
+        """The free-space raster of the poses ``visited`` (a mask ``[P]``), which the next
+        update uses: the sweeps of poses rasterised before are kept and only the new
+        ones are added; where a pose is forgotten, the raster is built over."""
+        if (~visited & self._rasterised).any():
+            self._rasterised = np.zeros_like(self._rasterised)
+            self._free_raster = None
+        fresh = visited & ~self._rasterised
+        if fresh.any():
+            raster = free_space(self.contacts, self.poses, self.robot, self.domain, which=np.flatnonzero(fresh))
+            if self._free_raster is not None:
+                raster = eqx.tree_at(lambda f: f.free, raster, self._free_raster.free | raster.free)
+            self._free_raster = raster
+            self._rasterised = self._rasterised | visited
+        return self._free_raster
 
     def result(self) -> FusedResult:
         """The map after the last update, scored."""

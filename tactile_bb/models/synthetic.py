@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tactile_bb.geometry import rect_corners
+from tactile_bb.geometry import CORNER_SIGNS
 from tactile_bb.models.board import Board, Shapelets
 from tactile_bb.params import ModelParams
 
@@ -26,10 +26,14 @@ def random_scene(
     params = ModelParams.paper() if params is None else params
     num_tables = int(rng.integers(0, max_tables + 1)) if num_tables is None else num_tables
     tables, legs = [], []
+    width, breadth, half = float(params.table_width), float(params.table_breadth), float(params.leg_width) / 2
     for k in range(num_tables):
         pose = (rng.uniform(-extent, extent), rng.uniform(-extent, extent), rng.uniform(-np.pi, np.pi))
         tables.append(pose)
-        corners = np.asarray(rect_corners(np.asarray(pose), float(params.table_width), float(params.table_breadth)))
+        # rect_corners in NumPy: op by op in JAX, each scene cost hundreds of dispatches.
+        local = np.asarray(CORNER_SIGNS, float) * np.array([width, breadth]) / 2
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        corners = np.stack([pose[0] + c * local[:, 0] - s * local[:, 1], pose[1] + s * local[:, 0] + c * local[:, 1]], -1)
         for c in range(4):
             if len(legs) < max_legs and rng.uniform() < 0.7:
                 jitter = rng.normal(0, 0.15, 2)
@@ -38,7 +42,6 @@ def random_scene(
     for _ in range(min(num_orphans, max_legs - len(legs))):
         legs.append((rng.uniform(-extent, extent), rng.uniform(-extent, extent), rng.uniform(-np.pi, np.pi)))
     shapelets = []
-    half = float(params.leg_width) / 2
     for _ in range(num_shapelets):
         if legs and rng.uniform() < 0.8:
             x, y, th = legs[int(rng.integers(len(legs)))][:3]
