@@ -73,7 +73,7 @@ def one_device():
 # run in the suite, four (a padded batch) with -m slow.
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("count", [2, pytest.param(4, marks=pytest.mark.slow)])
-def test_results_are_bit_identical_on_one_two_and_four_cpu_devices(one_device, count):
+def test_results_on_more_cpu_devices_are_bit_identical_to_one(one_device, count):
     run = _map_on(count)
     for key in ("tables", "raw", "active", "metrics", "log_joint"):
         assert run[key] == one_device[key], (count, key)
