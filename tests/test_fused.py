@@ -439,3 +439,5 @@ def test_the_mappers_free_space_follows_the_poses_it_is_given():
         np.testing.assert_array_equal(got, want)
     assert np.asarray(got).any() and not np.array_equal(got, free_space(
         mapper.contacts, mapper.poses, mapper.robot, mapper.domain, which=np.arange(count)).free)
+    with pytest.raises(ValueError, match="visited"):
+        mapper.free_space_of(np.zeros(count, bool))

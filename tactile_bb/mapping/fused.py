@@ -516,10 +516,7 @@ class FusedMapper:
         order along the trajectory: what an exploring robot has seen. The free space
         of poses seen before is kept, so a step costs the new poses' sweeps."""
         visited = np.asarray(visited)
-        if visited.shape != self.poses.shape[:1] or visited.dtype != bool or not visited.any():
-            raise ValueError(f"visited must be a boolean mask [{self.poses.shape[0]}] with a pose in it, "
-                             f"got dtype {visited.dtype} and shape {visited.shape}")
-        self.free_space_of(visited)
+        self.free_space_of(visited)  # checks the mask
         mask = self.touched & visited[:, None]
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
                              self.capacity)
@@ -534,6 +531,10 @@ class FusedMapper:
         """The free-space raster of the poses ``visited`` (a mask ``[P]``), which the next
         update uses: the sweeps of poses rasterised before are kept and only the new
         ones are added; where a pose is forgotten, the raster is built over."""
+        visited = np.asarray(visited)
+        if visited.shape != self.poses.shape[:1] or visited.dtype != bool or not visited.any():
+            raise ValueError(f"visited must be a boolean mask [{self.poses.shape[0]}] with a pose in it, "
+                             f"got dtype {visited.dtype} and shape {visited.shape}")
         if (~visited & self._rasterised).any():
             self._rasterised = np.zeros_like(self._rasterised)
             self._free_raster = None

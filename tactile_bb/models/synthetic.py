@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
-from tactile_bb.geometry import CORNER_SIGNS
+from tactile_bb.geometry import rect_corners
 from tactile_bb.models.board import Board, Shapelets
 from tactile_bb.params import ModelParams
+
+# Compiled once: op by op, each table's corners cost hundreds of dispatches.
+_rect_corners = jax.jit(rect_corners)
 
 
 def random_scene(
@@ -30,10 +34,7 @@ def random_scene(
     for k in range(num_tables):
         pose = (rng.uniform(-extent, extent), rng.uniform(-extent, extent), rng.uniform(-np.pi, np.pi))
         tables.append(pose)
-        # rect_corners in NumPy: op by op in JAX, each scene cost hundreds of dispatches.
-        local = np.asarray(CORNER_SIGNS, float) * np.array([width, breadth]) / 2
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        corners = np.stack([pose[0] + c * local[:, 0] - s * local[:, 1], pose[1] + s * local[:, 0] + c * local[:, 1]], -1)
+        corners = np.asarray(_rect_corners(np.asarray(pose), width, breadth))
         for c in range(4):
             if len(legs) < max_legs and rng.uniform() < 0.7:
                 jitter = rng.normal(0, 0.15, 2)
