@@ -1,6 +1,7 @@
 """The fused map's ablation: the paper's per-pose experiment against the fused map
-without walls, without free space, with the paper's nearest-side rule, and with
-everything, on the paper arena and random six-table arenas at each noise preset.
+without walls, without free space, with the paper's nearest-side rule, with
+everything (rival table sizes included), and with everything but told the arena's
+table size, on the paper arena and random six-table arenas at each noise preset.
 
 Each mode is a resumable sweep (``tactile_bb.sweep``) in ``DIR/<mode>/``: arena 0 is
 the paper's, arena k > 0 ``random_arena(k)``, and the reports of arena k use seed k.
@@ -10,6 +11,7 @@ deviation over arenas of each score.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -27,12 +29,16 @@ MODES = {
     "no_free_space": FusedSettings(free_space=False),
     "nearest_side": FusedSettings(side_rule="nearest"),
     "all": FusedSettings(),
+    "told_sizes": FusedSettings(table_sizes=None),  # everything, told the arena's table size
 }
-SCORES = ("precision", "recall", "f1", "centre_error", "phantoms", "phantoms_near_walls", "map_tables", "runtime_s")
+SCORES = ("precision", "recall", "f1", "centre_error", "size_error", "size_accuracy", "class_confusion", "post_f1",
+          "object_f1", "phantoms", "phantoms_near_walls", "map_tables", "runtime_s")
 
 
-def _arena(index: int):
-    return paper_arena() if index == 0 else random_arena(index, 6)
+def _arena(index: int, sizes=None, num_chairs: int = 0, num_posts: int = 0):
+    if index == 0:
+        return paper_arena()
+    return random_arena(index, 6, sizes=sizes, num_chairs=num_chairs, num_posts=num_posts)
 
 
 def _run(arena, noise, seed, settings):
@@ -44,9 +50,14 @@ def _run(arena, noise, seed, settings):
 
 
 def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"), modes=tuple(MODES),
-                 progress: bool = True) -> list[dict]:
-    """Every mode on the paper arena and ``num_arenas`` random ones at each noise;
-    writes and returns the summary rows."""
+                 progress: bool = True, sizes=None, num_chairs: int = 0, num_posts: int = 0,
+                 classes=None) -> list[dict]:
+    """Every mode on the paper arena and ``num_arenas`` random ones at each noise (their
+    tables of sizes drawn from ``sizes`` ``[(width, breadth), ...]`` where given, with
+    ``num_chairs`` chairs and ``num_posts`` posts); the fused modes but ``told_sizes``
+    weigh the rival sizes ``classes`` where given (``FusedSettings.table_sizes``).
+    Writes and returns the summary rows. Scores a mode does not define (the per-pose
+    mode's sizes) are left out of its means."""
     if int(num_arenas) != num_arenas or num_arenas < 0:
         raise ValueError(f"num_arenas must be an integer >= 0, got {num_arenas!r}")
     unknown = [m for m in modes if m not in MODES]
@@ -56,7 +67,11 @@ def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"
     arenas = list(range(num_arenas + 1))
     summary = []
     for mode in modes:
-        rows = run_sweep(_arena, list(noises), arenas, out / mode, MODES[mode], progress, run=_run,
+        settings = MODES[mode]
+        if classes is not None and isinstance(settings, FusedSettings) and mode != "told_sizes":
+            settings = dataclasses.replace(settings, table_sizes=tuple(map(tuple, classes)))
+        rows = run_sweep(lambda index: _arena(index, sizes, num_chairs, num_posts), list(noises), arenas, out / mode,
+                         settings, progress, run=_run,
                          columns=("noise", "seed") + SCORES)
         for noise in noises:
             mine = [r for r in rows if r["noise"] == noise]

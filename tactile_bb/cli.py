@@ -35,6 +35,30 @@ def _arena(spec: str):
     return paper_arena() if spec == "paper" else load_arena(spec)
 
 
+def _table_sizes(spec: str):
+    """``--sizes``: 'arena' (the model is told the arena's size) or 'WxB[xL],...' (dm)."""
+    if spec == "arena":
+        return None
+    try:
+        sizes = tuple(tuple(float(v) for v in item.lower().split("x")) for item in spec.split(","))
+    except ValueError:
+        sizes = ()
+    if not sizes or any(len(z) not in (2, 3) for z in sizes):
+        raise ValueError(f"--sizes: expected 'arena' or sizes like '6x4,8x5,4x4x0.3' (dm: width x breadth "
+                         f"[x leg width]), got {spec!r}")
+    return sizes
+
+
+def _count(value: str) -> int:
+    try:
+        count = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value!r}") from None
+    if count < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value!r}")
+    return count
+
+
 def _noise(spec: str):
     if "," in spec:
         try:
@@ -54,6 +78,11 @@ def cmd_map(args) -> int:
     if args.resume and args.mode == "paper":
         raise ValueError("--resume continues a fused map's rounds: it needs --mode fused")
     arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
+    sizes = _table_sizes(args.sizes)
+    if sizes is not None:
+        from tactile_bb.mapping.fused import FusedSettings
+
+        FusedSettings(table_sizes=sizes)  # a bad size is named now, not after the per-pose map
     out = check_output_folder(args.out)
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
     num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
@@ -84,7 +113,7 @@ def cmd_map(args) -> int:
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.plotting import fused_map_figure
 
-    fused_settings = FusedSettings.fast() if args.fast else FusedSettings()
+    fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
     checkpoint = out / "checkpoint"
     if args.resume and (checkpoint / "fused.json").exists():
         print(f"resuming the fused map from {checkpoint}", flush=True)
@@ -152,7 +181,10 @@ def cmd_ablation(args) -> int:
     if args.arenas < 0:
         raise ValueError(f"--arenas must be >= 0, got {args.arenas}")
     out = check_output_folder(args.out)
-    rows = run_ablation(args.arenas, out, noises, modes)
+    sizes = None if args.sizes is None else _table_sizes(args.sizes)
+    classes = None if args.classes is None else _table_sizes(args.classes)
+    rows = run_ablation(args.arenas, out, noises, modes, sizes=sizes, num_chairs=args.chairs, num_posts=args.posts,
+                        classes=classes)
     plot_ablation(rows, out / "ablation.png")
     for r in rows:
         f1 = r["f1"]["mean"]
@@ -198,9 +230,15 @@ def cmd_arena(args) -> int:
     if args.paper == args.random:
         raise ValueError("arena: give exactly one of --paper or --random")
     check_output_folder(Path(args.out).parent, "--out's folder")
-    arena = paper_arena() if args.paper else random_arena(args.seed, args.tables)
+    sizes = None if args.sizes is None else _table_sizes(args.sizes)
+    if args.paper and (sizes is not None or args.chairs or args.posts):
+        raise ValueError("arena: --sizes, --chairs and --posts make a --random arena")
+    if sizes is not None and any(len(z) != 2 for z in sizes):
+        raise ValueError("--sizes: a random arena's tables share the leg width: give width x breadth only")
+    arena = paper_arena() if args.paper else random_arena(args.seed, args.tables, sizes=sizes, num_chairs=args.chairs,
+                                                          num_posts=args.posts)
     save_arena(arena, args.out)
-    print(f"wrote {args.out} ({len(arena.tables)} tables)")
+    print(f"wrote {args.out} ({len(arena.tables)} tables, {len(arena.chairs)} chairs, {len(arena.posts)} posts)")
     return 0
 
 
@@ -260,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor", choices=("geometric", "physics"), default="geometric",
                    help="reports from the geometric contact model with --noise, or from simulated whisker strain "
                         "through the calibrated classifiers (--noise ignored)")
+    p.add_argument("--sizes", default="6x4,8x5",
+                   help="the rival table sizes the fused map weighs (dm), or 'arena' to tell it the arena's")
     p.add_argument("--fast", action="store_true", help="fewer chains and steps")
     p.add_argument("--resume", action="store_true",
                    help="continue the fused map from OUT/checkpoint (saved after every round), bit for bit; "
@@ -279,7 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ablation", help="paper vs fused map without walls, free space or the soft side rule (resumable)")
     p.add_argument("--arenas", type=int, default=20, help="random six-table arenas beside the paper's")
     p.add_argument("--noise", default="noiseless,realistic,noisy")
-    p.add_argument("--modes", default="", help="comma-separated subset of paper,no_walls,no_free_space,nearest_side,all")
+    p.add_argument("--modes", default="", help="comma-separated subset of paper,no_walls,no_free_space,nearest_side,all,told_sizes")
+    p.add_argument("--sizes", default=None, help="table sizes the random arenas mix, e.g. '6x4,8x5' (dm)")
+    p.add_argument("--chairs", type=_count, default=0, help="chairs in each random arena")
+    p.add_argument("--posts", type=_count, default=0, help="lone legs in each random arena")
+    p.add_argument("--classes", default=None,
+                   help="the rival sizes the fused modes weigh (as map's --sizes; default: map's default)")
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_ablation)
 
@@ -311,6 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper", action="store_true")
     p.add_argument("--random", action="store_true")
     p.add_argument("--tables", type=int, default=6)
+    p.add_argument("--sizes", default=None, help="table sizes to mix, e.g. '6x4,8x5' (dm; one drawn per table)")
+    p.add_argument("--chairs", type=_count, default=0, help="chairs (4 x 4 dm frames, 0.3 dm legs)")
+    p.add_argument("--posts", type=_count, default=0, help="lone legs")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(fn=cmd_arena)

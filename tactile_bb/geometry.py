@@ -120,12 +120,13 @@ def rects_overlap_trig(
     cos_a: Float[ArrayLike, ""],
     sin_a: Float[ArrayLike, ""],
     pose_b: Float[ArrayLike, "3 *many"],
-    size_b: Float[ArrayLike, "2"],
+    size_b: Float[ArrayLike, "2 *sizes"],
     cos_b: Float[ArrayLike, "*many"],
     sin_b: Float[ArrayLike, "*many"],
 ) -> Bool[ArrayLike, "*many"]:
     """`rects_overlap` given each heading's cosine and sine; ``pose_b`` may hold many
-    rectangles along trailing axes (``[3, N]``), and NumPy inputs give NumPy outputs
+    rectangles along trailing axes (``[3, N]``), of one size or each its own
+    (``size_b [2, N]``), and NumPy inputs give NumPy outputs
     (a host-side loop would otherwise run eager JAX ops).
 
     Taking the trigonometry as input lets one rectangle be tested against many whose

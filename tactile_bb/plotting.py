@@ -32,8 +32,10 @@ def draw_table(ax, pose, size, leg_width, color="k", alpha=1.0, lw=1.0, legs=Tru
 def draw_arena(ax, arena, color="0.2"):
     for x1, y1, x2, y2 in arena.walls:
         ax.plot([x1, x2], [y1, y2], color=color, lw=2)
-    for t in arena.tables:
-        draw_table(ax, t, arena.table_size, arena.leg_width, color=color, lw=2)
+    for t, size in zip(arena.tables, arena.sizes()):
+        draw_table(ax, t, size, arena.leg_width, color=color, lw=2)
+    for p in getattr(arena, "posts", ()):
+        _square(ax, p, arena.leg_width, fill=True, facecolor=color, lw=0)
     xmin, xmax, ymin, ymax = arena.bounds
     ax.set_xlim(xmin - 2, xmax + 2)
     ax.set_ylim(ymin - 2, ymax + 2)
@@ -90,7 +92,7 @@ def fused_map_figure(result, path=None, title=None):
     for table in result.tables:
         p = table["existence"]
         colour = cmap(0.35 + 0.65 * p)
-        draw_table(ax, table["pose"], size, leg, color=colour, alpha=max(p, 0.15), lw=1.5, legs=True)
+        draw_table(ax, table["pose"], table.get("size", size), leg, color=colour, alpha=max(p, 0.15), lw=1.5, legs=True)
         cov = np.asarray(table["covariance"], float)[:2, :2]
         values, vectors = np.linalg.eigh(cov + 1e-9 * np.eye(2))
         angle = math.degrees(math.atan2(vectors[1, -1], vectors[0, -1]))
@@ -99,6 +101,8 @@ def fused_map_figure(result, path=None, title=None):
         # Above the centre, on a light patch: the ellipse sits on the centre itself.
         ax.annotate(f"{p:.2f}", table["pose"][:2], xytext=(0, 8), textcoords="offset points", ha="center",
                     va="bottom", fontsize=7, bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
+    for post in getattr(result, "posts", []):  # lone legs, shaded by existence
+        _square(ax, post["pose"], leg, fill=True, facecolor="tab:green", alpha=max(post["existence"], 0.15), lw=0)
     for x1, y1, x2, y2 in result.walls:
         ax.plot([x1, x2], [y1, y2], color="tab:orange", lw=2.5, solid_capstyle="butt")
     ax.plot(result.poses[:, 0], result.poses[:, 1], "-", color="0.85", lw=0.5, zorder=0)

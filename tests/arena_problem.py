@@ -77,7 +77,9 @@ def structure_code(tables, legs, walls) -> np.ndarray:
 class ArenaExact:
     """Importance-sampling estimates of every structure's probability under P_arena^beta."""
 
-    def __init__(self, problem: FusedProblem, config: SamplerConfig):
+    def __init__(self, problem: FusedProblem, config: SamplerConfig, table_size=None):
+        """``table_size`` (width, breadth, leg width) of the table, the model's by default;
+        the leg's width is always the model's ``params.leg_width``."""
         self.problem, self.config = problem, config
         model, data = problem.model, problem.data
         params = model.params
@@ -99,7 +101,8 @@ class ArenaExact:
 
         def one(t, ta, lp, la, par, cor, wp, wa):
             template = tbb.Board.empty(1, 1, params)
-            board = tbb.Board(t[None], template.table_size, template.table_texture, ta[None], lp[None],
+            size = template.table_size if table_size is None else jnp.asarray(table_size, template.table_size.dtype)[None]
+            board = tbb.Board(t[None], size, template.table_texture, ta[None], lp[None],
                               template.leg_width, template.leg_texture, par[None], cor[None], la[None])
             arena = ArenaBoard(board, wp[None], wa[None])
             lj = arena_log_joint(model, arena, data)
@@ -184,12 +187,12 @@ class ArenaExact:
         lf = self._log_f(table, full(tables), leg, full(legs), parent, corner, wall, full(walls), betas)
         return lf - log_q
 
-    def probabilities(self, seed: int, n: int, betas) -> tuple[np.ndarray, np.ndarray]:
-        """Structure probabilities ``[len(betas), 6]`` and their standard errors (delta
-        method over the independent estimates of each structure's mass)."""
+    def masses(self, seed: int, n: int, betas, structures=range(len(STRUCTURES))) -> tuple[np.ndarray, np.ndarray]:
+        """Unnormalised masses ``[len(betas), len(structures)]`` of the structures and
+        the variances of their estimates."""
         rng = np.random.default_rng(seed)
         means, variances = [], []
-        for s in range(len(STRUCTURES)):
+        for s in structures:
             lw = self.log_weights(rng, s, 1 if s == 0 else n, betas)
             top = np.max(lw, -1, keepdims=True)
             top = np.where(np.isfinite(top), top, 0.0)  # a structure off the support has no mass
@@ -197,9 +200,19 @@ class ArenaExact:
             scale = np.exp(top[:, 0])
             means.append(w.mean(-1) * scale)
             variances.append((w.var(-1) / w.shape[-1] if s else np.zeros(len(betas))) * scale**2)
-        z, var = np.stack(means, -1), np.stack(variances, -1)
-        total = z.sum(-1, keepdims=True)
-        p = z / total
-        jac = (np.eye(len(STRUCTURES))[None] - p[:, :, None]) / total[:, :, None]
-        se = np.sqrt(np.sum(jac**2 * var[:, None, :], -1))
-        return p, se
+        return np.stack(means, -1), np.stack(variances, -1)
+
+    def probabilities(self, seed: int, n: int, betas) -> tuple[np.ndarray, np.ndarray]:
+        """Structure probabilities ``[len(betas), 6]`` and their standard errors (delta
+        method over the independent estimates of each structure's mass)."""
+        return normalised(*self.masses(seed, n, betas))
+
+
+def normalised(z: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Probabilities from independent mass estimates ``z, var [B, S]``, and their
+    standard errors by the delta method."""
+    total = z.sum(-1, keepdims=True)
+    p = z / total
+    jac = (np.eye(z.shape[-1])[None] - p[:, :, None]) / total[:, :, None]
+    se = np.sqrt(np.sum(jac**2 * var[:, None, :], -1))
+    return p, se

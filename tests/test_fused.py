@@ -18,6 +18,8 @@ from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
                                      delta_wall_local, local_cause_sums, rasterise_free_space,
                                      shapelet_cause_sums)
+from tactile_bb.inference.sizes import leg_prior_delta
+from tactile_bb.models.classes import tables_and_chairs
 from tactile_bb.params import ModelParams
 from tactile_bb.sim.arena import Arena, paper_arena, random_arena
 
@@ -25,7 +27,7 @@ PARAMS = ModelParams.paper()
 DOMAIN = np.array([-3.0, 9.0, -3.0, 9.0])
 
 
-def _scene(free_segments=(), spreads=False):
+def _scene(free_segments=(), spreads=False, classes=None):
     """A wall at y = 0 felt at sixteen points over 4.5 dm, and two reports on one side of
     a leg at (5, 5). With ``spreads`` each report carries its own (sigma_r, sigma_theta)
     and the model weighs a leg's four sides softly."""
@@ -35,7 +37,7 @@ def _scene(free_segments=(), spreads=False):
     start = np.asarray([s[0] for s in free_segments], float).reshape(-1, 2)
     end = np.asarray([s[1] for s in free_segments], float).reshape(-1, 2)
     free = rasterise_free_space(start, end, DOMAIN)
-    model = ArenaModel(PARAMS, side_rule="soft") if spreads else ArenaModel(PARAMS)
+    model = ArenaModel(PARAMS, side_rule="soft") if spreads else ArenaModel(PARAMS, table_classes=classes)
     sigma = np.stack([np.linspace(0.1, 0.4, len(theta)), np.linspace(0.3, 0.05, len(theta))], -1) if spreads else None
     data, overflow = arena_data(xy, theta, np.ones(len(theta), bool), free, DOMAIN, model.cell, sigma=sigma)
     assert overflow == 0
@@ -53,7 +55,8 @@ def _leg_move(model, data, arena, sums, j, new):
     d_local, change, covered = delta_leg_local(model, data, arena.board, sums, j, new, arena.wall_pose,
                                                arena.wall_active)
     after = ArenaBoard(set_leg(arena.board, j, new), arena.wall_pose, arena.wall_active)
-    return delta_leg_structure(model.params, arena.board, j, new) + d_local, change, covered, after
+    widths = leg_prior_delta(F.FusedProblem(model, data), arena.board, j, new)  # the leg-width priors, with classes
+    return delta_leg_structure(model.params, arena.board, j, new) + d_local + widths, change, covered, after
 
 
 @jax.jit
@@ -67,7 +70,7 @@ def _wall_move(model, data, arena, sums, w, pose):
 def _table_move(model, data, arena, sums, lj, row):
     state = F.FusedState(arena.board, arena.wall_pose, arena.wall_active, sums, jnp.zeros(8, bool), lj)
     delta = (delta_table(model.params, arena.board, 0, row, arena.board.leg_parent, arena.board.leg_corner)
-             + F._wall_crossing_delta(state, F.FusedProblem(model, data), 0, row))
+             + F._arena_table_delta(state, F.FusedProblem(model, data), 0, row, arena.board.leg_parent))
     return delta, ArenaBoard(set_table(arena.board, 0, row), arena.wall_pose, arena.wall_active)
 
 
@@ -83,9 +86,10 @@ def _recomputed(model, data, after, sums, change):
             local_sums, updated)
 
 
-@pytest.mark.parametrize("spreads", [False, True], ids=["model_spreads", "report_spreads"])
-def test_local_deltas_match_the_full_log_joint(spreads):
-    model, data = _scene(SWEPT[:6], spreads)
+@pytest.mark.parametrize("spreads, classes", [(False, None), (True, None), (False, tables_and_chairs())],
+                         ids=["model_spreads", "report_spreads", "table_classes"])
+def test_local_deltas_match_the_full_log_joint(spreads, classes):
+    model, data = _scene(SWEPT[:6], spreads, classes)
     rng = np.random.default_rng(0)
     arena = ArenaBoard.empty(4, 8, 8, PARAMS)
     board = set_table(arena.board, 0, TableRow(jnp.array([4.0, 3.0, 0.1]), PARAMS.table_size, jnp.zeros(()), jnp.asarray(True)))
@@ -97,15 +101,17 @@ def test_local_deltas_match_the_full_log_joint(spreads):
         if step % 3 == 0:  # a leg: birth near a report, or a move
             j = step // 3 % 4
             pose = jnp.asarray([5.0, 5.0, 0.0] + rng.normal(0, [0.1, 0.1, 0.05]))
-            new = LegRow(pose, jnp.asarray(PARAMS.leg_width), jnp.zeros(()), jnp.int32(0 if j == 1 else -1),
+            width = 0.3 if classes is not None and step % 2 else float(PARAMS.leg_width)  # the leg-width priors
+            new = LegRow(pose, jnp.asarray(width), jnp.zeros(()), jnp.int32(0 if j == 1 else -1),
                          jnp.int32(2 if j == 1 else -1), jnp.asarray(True))
             delta, change, covered, after = _leg_move(model, data, arena, sums, j, new)
         elif step % 3 == 1:  # a wall piece: birth or move along the wall
             w = step // 3 % 3
             pose = jnp.asarray([1.0 + 0.5 * w, 0.0, math.pi / 2] + rng.normal(0, [0.05, 0.05, 0.03]))
             delta, change, covered, after = _wall_move(model, data, arena, sums, w, pose)
-        else:  # the table moves: the paper's delta plus its conflicts with the walls
-            row = TableRow(jnp.asarray([4.0, 3.0, 0.1] + rng.normal(0, [0.5, 0.5, 0.1])), PARAMS.table_size,
+        else:  # the table moves: the paper's delta plus its conflicts with the walls (and its class prior)
+            size = PARAMS.table_size if classes is None else classes.sizes[step // 3 % 3]
+            row = TableRow(jnp.asarray([4.0, 3.0, 0.1] + rng.normal(0, [0.5, 0.5, 0.1])), size,
                            jnp.zeros(()), jnp.asarray(True))
             (delta, after), change, covered = _table_move(model, data, arena, sums, lj, row), None, True
         assert bool(covered)
@@ -269,7 +275,10 @@ def test_summary_clusters_tables_across_samples(scene_runs):
             if (n, c) in ((4, 0), (5, 1), (6, 0)):
                 table_pose[n, c, 2] = [20.0, 20.0, 0.0]
                 table_active[n, c, 2] = True
-    samples = F.FusedSamples(*map(jnp.asarray, (table_pose, table_active, leg_pose, leg_parent, leg_corner, leg_active,
+    table_size = np.broadcast_to(np.asarray(PARAMS.table_size), (N, C, K, 3))
+    samples = F.FusedSamples(*map(jnp.asarray, (table_pose, table_active, table_size, leg_pose,
+                                                np.full(leg_active.shape, float(PARAMS.leg_width)), leg_parent,
+                                                leg_corner, leg_active,
                                                 np.zeros((N, 1, C)), table_active.sum(-1)[:, None, :].astype(np.int32),
                                                 leg_active.sum(-1)[:, None, :].astype(np.int32),
                                                 np.zeros((N, 1, C), np.int32))))

@@ -246,6 +246,9 @@ def test_cli_errors_are_one_line_naming_what_was_wrong(tmp_path, capsys):
         (("sensing-report", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o")), "--data", 2),
         (("physics-dataset", "--kind", "radial", "--out", str(a_file)), "--out", 2),
         (("arena", "--random", "--out", str(a_file / "arena.json")), "--out", 2),
+        (("map", "--sizes", "6x4,big", "--out", str(tmp_path / "o")), "--sizes", 2),
+        (("map", "--sizes", "6x4,0x4", "--out", str(tmp_path / "o")), "table_sizes: sizes must be finite and positive", 2),
+        (("arena", "--paper", "--sizes", "6x4,8x5", "--out", str(tmp_path / "a.json")), "--sizes", 2),
     ]
     for argv, needle, want in cases:
         status, err = _cli(capsys, *argv)

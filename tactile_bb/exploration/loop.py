@@ -50,8 +50,10 @@ POLICIES = ("random", "coverage", "paper", "corrected")
 
 
 def _loop_fused() -> FusedSettings:
+    # Told the arena's table size: the policies' predictions read it too (rival sizes
+    # in exploration are not built yet).
     return FusedSettings(num_chains=4, num_rungs=2, num_samples=20, thin=10, burn_in=0.25, min_rounds=1, max_rounds=1,
-                         grid=(15, 15, 4))
+                         grid=(15, 15, 4), table_sizes=None)
 
 
 @dataclass(frozen=True)
@@ -97,7 +99,7 @@ class ExploreSettings:
     def fast(cls, **kw) -> "ExploreSettings":
         """A cheap setting for tests."""
         fused = FusedSettings(num_chains=2, num_rungs=2, num_samples=8, thin=5, burn_in=0.25, min_rounds=1,
-                              max_rounds=1, grid=(10, 10, 4))
+                              max_rounds=1, grid=(10, 10, 4), table_sizes=None)
         return cls(**{"num_poses": 12, "fused": fused, "hot_steps": 5, "prediction_sweep_samples": 5, **kw})
 
 

@@ -351,13 +351,14 @@ def evaluate_leg(key, state: ChainState, problem: Problem, beta, config: Sampler
 
 def evaluate_table(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, draft: Draft,
                    extra_delta=None):
-    """A table draft's verdict; ``extra_delta(state, problem, k, new_row)`` adds factors
-    of a larger board (the arena's walls) to the change."""
+    """A table draft's verdict; ``extra_delta(state, problem, k, new_row, parent)`` adds
+    factors of a larger board (the arena's walls and classes) to the change, ``parent``
+    the legs' parents after the move."""
     k, new_row, parent, corner = draft.slot, draft.table, draft.leg_parent, draft.leg_corner
     valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
     delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
     if extra_delta is not None:
-        delta = delta + extra_delta(state, problem, k, new_row)
+        delta = delta + extra_delta(state, problem, k, new_row, parent)
     board = state.board
     if config.support == "linked":
         # As in `evaluate_leg`, the board after the move is selects over the columns it changes.

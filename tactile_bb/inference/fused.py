@@ -36,6 +36,8 @@ from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
 from tactile_bb.inference import proposals as Q
+from tactile_bb.inference import sizes
+from tactile_bb.inference.sizes import class_prior_delta
 from tactile_bb.inference.diagnostics import acceptance_rates
 from tactile_bb.inference.tempering import rung_of_state, swap_rungs
 from tactile_bb.models import Board, LegRow, TableRow, canonical_board, delta_leg_structure, leg_row, table_row
@@ -45,7 +47,7 @@ from tactile_bb.models.arena import (ArenaBoard, ArenaData, ArenaModel, BlockCha
                                      table_wall_conflicts)
 
 MOVES = ("leg_birth_death", "child_birth_death", "table_birth_death", "reparent", "leg_walk", "table_walk",
-         "wall_birth_death", "wall_walk")
+         "wall_birth_death", "wall_walk", "table_resize", "leg_resize")
 NUM_MOVES = len(MOVES)
 _TRUNC = 3.0  # shapelet-driven kernels end at three spreads: their densities stay local
 
@@ -55,7 +57,8 @@ class FusedConfig(eqx.Module):
     proposals' spreads (dm, rad)."""
 
     base: bb.SamplerConfig = eqx.field(static=True, default=bb.SamplerConfig())
-    move_probs: tuple[float, ...] = eqx.field(static=True, default=(0.16, 0.1, 0.14, 0.06, 0.14, 0.1, 0.14, 0.16))
+    move_probs: tuple[float, ...] = eqx.field(static=True,
+                                              default=(0.16, 0.1, 0.14, 0.06, 0.14, 0.1, 0.14, 0.16, 0.08, 0.06))
     wall_normal_xy: float = eqx.field(static=True, default=0.05)
     wall_theta: float = eqx.field(static=True, default=0.05)
     wall_walk_xy: float = eqx.field(static=True, default=0.05)
@@ -69,10 +72,18 @@ class FusedConfig(eqx.Module):
             raise ValueError(f"refresh_every must be >= 1, got {self.refresh_every}")
 
     def for_model(self, model: ArenaModel) -> "FusedConfig":
-        """The move weights with the wall moves off when the model has no walls."""
-        if model.walls:
+        """The move weights with the wall moves off when the model has no walls, the
+        size move off when its tables have one size, and the leg-width move when its
+        legs have one width."""
+        off = set() if model.walls else {6, 7}
+        classes = model.table_classes
+        if classes is None or classes.num_classes < 2:
+            off.add(8)
+        if classes is None or classes.num_leg_widths < 2:
+            off.add(9)
+        if not off:
             return self
-        probs = tuple(p if i < 6 else 0.0 for i, p in enumerate(self.move_probs))
+        probs = tuple(0.0 if i in off else p for i, p in enumerate(self.move_probs))
         return FusedConfig(self.base, probs, self.wall_normal_xy, self.wall_theta, self.wall_walk_xy,
                            self.wall_walk_theta, self.refresh_every)
 
@@ -93,6 +104,10 @@ class FusedProblem(bb.BoardProblem):
     @property
     def domain(self):
         return self.data.domain
+
+    @property
+    def table_classes(self):
+        return self.model.table_classes
 
 
 class FusedState(bb.BoardChain):
@@ -185,7 +200,8 @@ def evaluate_leg(key, state: FusedState, problem: FusedProblem, beta, config: Fu
     valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, data.domain))
     d_local, change, covered = delta_leg_local(model, data, board, state.cause_sums, j, new_row, state.wall_pose,
                                                state.wall_active)
-    delta = delta_leg_structure(model.params, board, j, new_row) + d_local
+    delta = delta_leg_structure(model.params, board, j, new_row) + d_local + sizes.leg_prior_delta(problem, board, j,
+                                                                                                  new_row)
     links, supported = bb.leg_move_support(base, board, state.leg_linked, j, new_row,
                                            leg_links_local(model, data, new_row, base.link_delta))
     valid = valid & covered & supported
@@ -219,10 +235,12 @@ def _log_mixture(log_per, valid, count, weight, log_uniform):
     return jnp.where(count > 0, mixed, log_uniform)
 
 
-def sample_orphan_leg(key, problem: FusedProblem, scales: Q.ProposalScales):
-    """A leg behind a uniformly chosen shapelet, offset by truncated normals (or, with
-    weight ``uniform_weight``, uniform over the domain and a quarter turn)."""
-    data, width = problem.data, problem.params.leg_width
+def sample_orphan_leg(key, problem: FusedProblem, scales: Q.ProposalScales, width=None):
+    """A leg of ``width`` (the model's by default) behind a uniformly chosen shapelet,
+    offset by truncated normals (or, with weight ``uniform_weight``, uniform over the
+    domain and a quarter turn)."""
+    data = problem.data
+    width = problem.params.leg_width if width is None else width
     k_pick, k_noise, k_theta, k_mix, k_uniform = jax.random.split(key, 5)
     s = _pick_shapelet(k_pick, data)
     sh = data.shapelets
@@ -235,9 +253,10 @@ def sample_orphan_leg(key, problem: FusedProblem, scales: Q.ProposalScales):
     return jnp.where(use_uniform, Q._sample_uniform(k_uniform, data.domain, math.pi / 2), jnp.concatenate([xy, theta[None]]))
 
 
-def log_q_orphan_leg(pose, problem: FusedProblem, scales: Q.ProposalScales):
+def log_q_orphan_leg(pose, problem: FusedProblem, scales: Q.ProposalScales, width=None):
     """Log density of ``sample_orphan_leg`` at ``pose``: the shapelets of the block around it."""
-    data, width = problem.data, problem.params.leg_width
+    data = problem.data
+    width = problem.params.leg_width if width is None else width
     _, safe, valid = block_shapelets(data, pose[:2])
     sh = data.shapelets
     theta = sh.theta[safe]
@@ -296,12 +315,14 @@ def draw_leg_birth_death(key, state: FusedState, problem: FusedProblem, config: 
     birth = jax.random.bernoulli(k_dir)
     free, full = bb._first_free(board.leg_active)
     victim, count = Q.choose(k_pick, orphans)
-    pose = jnp.where(birth, sample_orphan_leg(k_pose, problem, base.scales), board.leg_pose[victim])
-    log_q = log_q_orphan_leg(pose, problem, base.scales)
+    width, log_q_width = moves.leg_width_draw(jax.random.fold_in(k_dir, 1), problem, board, birth, victim)
+    pose = jnp.where(birth, sample_orphan_leg(k_pose, problem, base.scales, width), board.leg_pose[victim])
+    log_q = log_q_orphan_leg(pose, problem, base.scales, width) + log_q_width
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, ~full, count > 0)
-    return _no_wall(state, bb.leg_draft(board, jnp.where(birth, free, victim), bb._new_leg(params, pose, -1, -1, birth),
-                                        ratio, valid, 0, overflow=birth & full))
+    row = moves._with_width(bb._new_leg(params, pose, -1, -1, birth), width)
+    return _no_wall(state, bb.leg_draft(board, jnp.where(birth, free, victim), row, ratio, valid, 0,
+                                        overflow=birth & full))
 
 
 def evaluate_wall(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
@@ -359,28 +380,48 @@ def _shared(draw):
     return run
 
 
-def _wall_crossing_delta(state: FusedState, problem: FusedProblem, k, new_row: TableRow):
-    """Change of the table-wall crossing factor when table slot ``k`` becomes ``new_row`` (O(W))."""
+def _arena_table_delta(state: FusedState, problem: FusedProblem, k, new_row: TableRow, parent):
+    """Change of the arena's own table factors when table slot ``k`` becomes
+    ``new_row`` and the legs re-point to ``parent [M]``: the walls it crosses (O(W)),
+    its class prior and its legs' width priors (O(M W))."""
     model, board = problem.model, state.board
     count = lambda pose, size, active: table_wall_conflicts(model, pose, size, active, state.wall_pose, state.wall_active)
     change = (count(new_row.pose, new_row.size, new_row.active)
               - count(board.table_pose[k], board.table_size[k], board.table_active[k]))
-    return change * jnp.log(model.params.eps_o)
+    return (change * jnp.log(model.params.eps_o) + class_prior_delta(problem, board, k, new_row)
+            + sizes.table_prior_delta(problem, board, k, new_row, parent))
 
 
 def evaluate_table(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
     """A table draft's verdict: the blackboard's, plus the walls it crosses (no
     shapelet enters a table move)."""
     verdict, info = bb.evaluate_table(key, state, problem, beta, config.base, fused.base,
-                                      extra_delta=_wall_crossing_delta)
+                                      extra_delta=_arena_table_delta)
     return _from_bb(problem, state, verdict), info
+
+
+def draw_table_resize(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
+    """A table takes another size class (``tactile_bb.inference.sizes``)."""
+    if problem.table_classes is None:  # the move's weight is zero then; its branch still compiles
+        return _no_wall(state, bb.table_draft(state.board, jnp.int32(0), table_row(state.board, 0),
+                                              state.board.leg_parent, state.board.leg_corner,
+                                              jnp.zeros((), state.log_joint.dtype), jnp.asarray(False), 8))
+    return _no_wall(state, sizes.draw_table_resize(key, state, problem, config.base, 8))
+
+
+def draw_leg_resize(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
+    """A leg takes another leg width (``tactile_bb.inference.sizes``)."""
+    if problem.table_classes is None:  # the move's weight is zero then; its branch still compiles
+        return _no_wall(state, bb.leg_draft(state.board, jnp.int32(0), leg_row(state.board, 0),
+                                            jnp.zeros((), state.log_joint.dtype), jnp.asarray(False), 9))
+    return _no_wall(state, sizes.draw_leg_resize(key, state, problem, config.base, 9))
 
 
 DRAWS = (draw_leg_birth_death, _shared(moves.draw_child_birth_death), _shared(moves.draw_table_birth_death),
          _shared(moves.draw_reparent), _shared(moves.draw_leg_walk), _shared(moves.draw_table_walk),
-         draw_wall_birth_death, draw_wall_walk)
+         draw_wall_birth_death, draw_wall_walk, draw_table_resize, draw_leg_resize)
 LEG, TABLE, WALL = 0, 1, 2
-MOVE_KINDS = (LEG, LEG, TABLE, LEG, LEG, TABLE, WALL, WALL)
+MOVE_KINDS = (LEG, LEG, TABLE, LEG, LEG, TABLE, WALL, WALL, TABLE, LEG)
 EVALUATIONS = (evaluate_leg, evaluate_table, evaluate_wall)  # indexed by kind
 
 
@@ -409,9 +450,9 @@ class FusedStats(eqx.Module):
     """Move counts per type (summed over chains and steps), swap counts per rung pair,
     and capacity overflows."""
 
-    proposed: Float[Array, " 8"]
-    valid: Float[Array, " 8"]
-    accepted: Float[Array, " 8"]
+    proposed: Float[Array, " 10"]
+    valid: Float[Array, " 10"]
+    accepted: Float[Array, " 10"]
     overflow: Float[Array, ""]
     swap_accepts: Float[Array, " R1"]
     swap_attempts: Float[Array, " R1"]
@@ -431,7 +472,9 @@ class FusedSamples(eqx.Module):
 
     table_pose: Float[Array, "*n C K 3"]
     table_active: Bool[Array, "*n C K"]
+    table_size: Float[Array, "*n C K 3"]  # (width, breadth, leg width), dm
     leg_pose: Float[Array, "*n C M 3"]
+    leg_width: Float[Array, "*n C M"]
     leg_parent: Int[Array, "*n C M"]
     leg_corner: Int[Array, "*n C M"]
     leg_active: Bool[Array, "*n C M"]
@@ -516,7 +559,8 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         pick = lambda x: x[rows]
         b = states.board
         in_rung = lambda x: x.reshape(R, C)[labels, jnp.arange(C)[None]]
-        sample = FusedSamples(pick(b.table_pose), pick(b.table_active), pick(b.leg_pose), pick(b.leg_parent),
+        sample = FusedSamples(pick(b.table_pose), pick(b.table_active), pick(b.table_size), pick(b.leg_pose),
+                              pick(b.leg_width), pick(b.leg_parent),
                               pick(b.leg_corner), pick(b.leg_active), in_rung(states.log_joint),
                               in_rung(jnp.sum(b.table_active, -1)), in_rung(jnp.sum(b.leg_active, -1)),
                               in_rung(jnp.sum(states.wall_active, -1)))

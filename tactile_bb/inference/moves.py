@@ -50,6 +50,25 @@ def draw_leg_birth_death(key, state: ChainState, problem: Problem, config: Sampl
                      overflow=birth & full)
 
 
+def leg_width_draw(key, problem, board: Board, birth, victim):
+    """The width of a leg born (drawn uniformly from the classes' leg widths) or dying
+    (the victim's), and its log proposal probability: the model's one width (log 1)
+    without rival leg widths."""
+    classes = getattr(problem, "table_classes", None)
+    dtype = board.leg_pose.dtype
+    if classes is None:
+        return jnp.asarray(problem.params.leg_width, dtype), jnp.zeros((), dtype)
+    widths = classes.leg_widths.astype(dtype)
+    if classes.num_leg_widths == 1:
+        return widths[0], jnp.zeros((), dtype)
+    born = widths[jax.random.randint(key, (), 0, classes.num_leg_widths)]
+    return jnp.where(birth, born, board.leg_width[victim]), -jnp.log(jnp.asarray(classes.num_leg_widths, dtype))
+
+
+def _with_width(row: LegRow, width) -> LegRow:
+    return LegRow(row.pose, jnp.asarray(width, row.width.dtype), row.texture, row.parent, row.corner, row.active)
+
+
 def draw_child_birth_death(key, state: BoardChain, problem: BoardProblem, config: SamplerConfig) -> Draft:
     """A table proposes a leg at one of its corners, Q(ch(T) | T), paired with the death
     of a leg that has a parent."""
@@ -70,11 +89,12 @@ def draw_child_birth_death(key, state: BoardChain, problem: BoardProblem, config
                             jnp.clip(corner, 0, 3))
     pose = jnp.where(birth, Q.sample_child_leg(k_pose, mean, config.scales, discrete, config.adopt_radius),
                      board.leg_pose[victim])
-    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete, config.adopt_radius)
+    width, log_q_width = leg_width_draw(jax.random.fold_in(k_dir, 1), problem, board, birth, victim)
+    log_q = Q.log_q_child_leg(pose, mean, config.scales, discrete, config.adopt_radius) + log_q_width
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_pick - log_q, log_pick + log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, (n_tables > 0) & ~full, count > 0)
-    return leg_draft(board, jnp.where(birth, free, victim), _new_leg(params, pose, parent, corner, birth), ratio, valid,
-                     1, overflow=birth & full & (n_tables > 0))
+    return leg_draft(board, jnp.where(birth, free, victim), _with_width(_new_leg(params, pose, parent, corner, birth), width),
+                     ratio, valid, 1, overflow=birth & full & (n_tables > 0))
 
 
 def adoption(board: Board, table_pose, table_size, k, orphans, radius):
@@ -95,18 +115,28 @@ def adoption(board: Board, table_pose, table_size, k, orphans, radius):
 def draw_table_birth_death(key, state: BoardChain, problem: BoardProblem, config: SamplerConfig) -> Draft:
     """An orphan leg proposes a table with itself at a corner, Q(pa(L) | L); the new
     table adopts nearby orphans by rule A. Paired with a table's death, which orphans
-    its legs (and is impossible unless A would re-adopt exactly them)."""
+    its legs (and is impossible unless A would re-adopt exactly them). Where the
+    problem has ``table_classes``, a birth draws the table's class uniformly first."""
     # Birth and death share one pass over the orphan pairs: under vmap a per-chain
     # `cond` runs both sides, and the pair weights are most of this move's cost. The
     # direction only selects the inputs (which orphans, which pose, which slot).
     k_dir, k_pose, k_pick = jax.random.split(key, 3)
     board, params = state.board, problem.params
-    size = params.table_size.astype(board.table_pose.dtype)
     orphans = _orphans(board)
     n_tables = jnp.sum(board.table_active)
     birth = jax.random.bernoulli(k_dir)
     free, full = _first_free(board.table_active)
     victim, count = Q.choose(k_pick, board.table_active)
+    classes = getattr(problem, "table_classes", None)
+    if classes is None:
+        size, log_q_class = params.table_size.astype(board.table_pose.dtype), 0.0
+    else:
+        # Rival sizes: a birth draws its class uniformly (a death names its victim's),
+        # the class's probability joining the proposal density.
+        born_class = jax.random.randint(jax.random.fold_in(k_dir, 1), (), 0, classes.num_classes)
+        size = classes.sizes.astype(board.table_pose.dtype)[
+            jnp.where(birth, born_class, classes.class_of(board.table_size[victim]))]
+        log_q_class = -jnp.log(float(classes.num_classes))
     # A death orphans the victim's children; the board before a birth is the board
     # after the death, so both sides weigh the same orphans by the same rule.
     children = ~birth & board.leg_active & (board.leg_parent == victim)
@@ -122,9 +152,10 @@ def draw_table_birth_death(key, state: BoardChain, problem: BoardProblem, config
     # Rule A from the board without the table: a birth's adoption, or the check that a
     # death is reversible (A takes exactly the victim's children back).
     parent, corner, _ = adoption(before, pose, size, slot, before_orphans, config.adopt_radius)
-    # The reverse of a death is a birth, which makes tables of the model's size only.
+    # The reverse of a death is a birth, which makes tables of the model's sizes only.
     reversible = (jnp.all((parent == board.leg_parent) & jnp.where(children, corner == board.leg_corner, True))
                   & jnp.all(board.table_size[victim] == size))
+    log_q = log_q + log_q_class
     ratio = jnp.where(birth, -jnp.log(n_tables + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, ~full, (count > 0) & reversible)
     row = TableRow(pose, jnp.where(birth, size, board.table_size[victim]), jnp.zeros((), pose.dtype), birth)

@@ -39,6 +39,7 @@ from tactile_bb.mapping.per_pose import model_params, report_noise, simulate_rep
 from tactile_bb.mapping.stages import Stages
 from tactile_bb.mapping.scoring import distance_to_walls, heading_error, inside_walls, match_tables
 from tactile_bb.models.arena import ArenaBoard, ArenaModel, arena_data, build_grid, rasterise_free_space
+from tactile_bb.models.classes import TableClasses
 from tactile_bb.params import ModelParams
 from tactile_bb.physical_sensor import PhysicalSensor
 from tactile_bb.sim.arena import Arena, pose_grid
@@ -82,8 +83,22 @@ class FusedSettings:
     match_distance: float = 1.0
     match_angle: float = 0.25
     grid: tuple[int, int, int] = (10, 10, 4)
+    # The rival table sizes (width, breadth[, leg width]; dm) the model weighs, equally
+    # likely, with the paper's leg width where none is given: the robot is not told
+    # the arena's. A square frame is a chair's. None: every table has the size the
+    # arena was built with (the model is told it, as in the paper).
+    table_sizes: tuple[tuple[float, ...], ...] | None = ((6.0, 4.0), (8.0, 5.0))
 
     def __post_init__(self):
+        if self.table_sizes is not None:
+            if (not isinstance(self.table_sizes, (tuple, list)) or len(self.table_sizes) < 1
+                    or any(not isinstance(z, (tuple, list)) or len(z) not in (2, 3) for z in self.table_sizes)):
+                raise ValueError("FusedSettings.table_sizes must be ((width, breadth[, leg_width]), ...), "
+                                 f"got {self.table_sizes!r}")
+            try:
+                TableClasses.of([list(z[:2]) + [z[2] if len(z) == 3 else 1.0] for z in self.table_sizes])
+            except ValueError as err:
+                raise ValueError(f"FusedSettings.table_sizes: {err}") from None
         for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "min_rounds",
                      "max_rounds"):
             value = getattr(self, name)
@@ -112,21 +127,43 @@ class FusedSettings:
         (2.5 sigma_r beyond a leg's half-diagonal, or a wall piece's surface)."""
         sigma_r = float(params.sigma_r)
         wall_reach = max(0.5, 2.5 * sigma_r)
-        cut = max(0.85, math.hypot(0.6, wall_reach), float(params.leg_width) / math.sqrt(2) + 2.5 * sigma_r)
-        return ArenaModel(params, walls=self.walls, free_space=self.free_space, side_rule=self.side_rule,
-                          wall_reach=wall_reach, cut_radius=cut)
+        classes = self.table_classes(params)
+        widest = max([float(params.leg_width)] + ([] if classes is None else np.asarray(classes.leg_widths).tolist()))
+        cut = max(0.85, math.hypot(0.6, wall_reach), widest / math.sqrt(2) + 2.5 * sigma_r)
+        return ArenaModel(params, table_classes=classes, walls=self.walls,
+                          free_space=self.free_space, side_rule=self.side_rule, wall_reach=wall_reach, cut_radius=cut)
+
+    def table_classes(self, params: ModelParams) -> TableClasses | None:
+        """The rival sizes as classes, with ``params``' leg width (None when told the size)."""
+        if self.table_sizes is None:
+            return None
+        leg = float(params.leg_width)
+        return TableClasses.of([[z[0], z[1], z[2] if len(z) == 3 else leg] for z in self.table_sizes],
+                               names=tuple(f"{z[0]:g}x{z[1]:g}" for z in self.table_sizes))
+
+    def largest_table(self, arena: Arena) -> tuple[float, float]:
+        """The largest table the model may place (for the domain's margin)."""
+        sizes = [tuple(arena.table_size)] if self.table_sizes is None else [z[:2] for z in self.table_sizes]
+        return max(sizes, key=lambda s: math.hypot(*s))
 
 
-def matched_params(arena: Arena, noise: NoiseModel, sensor: PhysicalSensor | None = None) -> ModelParams:
+def matched_params(arena: Arena, noise: NoiseModel, sensor: PhysicalSensor | None = None,
+                   told_sizes: bool = True) -> ModelParams:
     """The model's constants for the fused map: the paper's, with sigma_r and
     sigma_theta at least the reports' own spreads (a model told 0.2 dm of a sensor
-    that errs by 0.5 dm finds no table)."""
+    that errs by 0.5 dm finds no table). With ``told_sizes`` the table size and leg
+    width are the arena's; without, the paper's (the rival sizes are the settings')."""
     if sensor is not None:
-        return model_params(arena, sensor)
-    base = ModelParams.paper()
-    sigma_r, sigma_theta = max(float(base.sigma_r), noise.sigma_r), max(float(base.sigma_theta), noise.sigma_theta)
-    return ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
-                             leg_width=arena.leg_width, sigma_r=sigma_r, sigma_theta=sigma_theta)
+        params = model_params(arena, sensor)
+    else:
+        base = ModelParams.paper()
+        sigma_r, sigma_theta = max(float(base.sigma_r), noise.sigma_r), max(float(base.sigma_theta), noise.sigma_theta)
+        params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
+                                   leg_width=arena.leg_width, sigma_r=sigma_r, sigma_theta=sigma_theta)
+    if told_sizes:
+        return params
+    paper = ModelParams.paper()
+    return params.replace(table_width=paper.table_width, table_breadth=paper.table_breadth, leg_width=paper.leg_width)
 
 
 @dataclass
@@ -146,14 +183,20 @@ class FusedResult:
     settings: FusedSettings
     runtime_s: float = 0.0
     metrics: dict = field(default_factory=dict)
+    posts: list[dict] = field(default_factory=list)  # lone legs: existence, mean pose
 
     def confident_tables(self) -> np.ndarray:
         """``[N, 3]`` mean poses of the tables whose existence passes the threshold."""
         keep = [t["pose"] for t in self.tables if t["existence"] >= self.settings.existence_threshold]
         return np.asarray(keep, float).reshape(-1, 3)
 
+    def confident_posts(self) -> np.ndarray:
+        """``[N, 3]`` mean poses of the posts whose existence passes the threshold."""
+        keep = [p["pose"] for p in self.posts if p["existence"] >= self.settings.existence_threshold]
+        return np.asarray(keep, float).reshape(-1, 3)
+
     def to_json(self) -> dict:
-        return {"map": self.tables, "walls": self.walls.tolist()}
+        return {"map": self.tables, "posts": self.posts, "walls": self.walls.tolist()}
 
 
 def arena_domain(poses: np.ndarray, robot: Robot, table_size) -> np.ndarray:
@@ -190,11 +233,12 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     samples = jax.tree.map(np.asarray, run.samples)
     records = samples.table_active.shape[0]
     start = int(settings.burn_in * records)
-    samples = jax.tree.map(lambda x: x[start:], samples)
+    samples = _one_copy_of_squares(jax.tree.map(lambda x: x[start:], samples))
     active = samples.table_active  # [N, C, K]
     draws = active.shape[0] * active.shape[1]
     rows = np.argwhere(active)  # (n, c, k) of every sampled table
     points = samples.table_pose[active]
+    sizes = samples.table_size[active][:, :2]  # [n, 2] width, breadth
     draw_of = rows[:, 0] * active.shape[1] + rows[:, 1]
     tables = []
     for members in _leader_clusters(points, settings.match_distance, settings.match_angle):
@@ -204,6 +248,7 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         tables.append({"existence": len(np.unique(draw_of[members])) / draws,
                        "pose": [float(v) for v in unwrapped.mean(0)],
                        "covariance": np.asarray(cov, float).tolist(),
+                       **_cluster_size(sizes[members], settings),
                        "legs": _cluster_legs(samples, rows[members]), "samples": int(len(members))})
     tables = sorted((t for t in tables if t["existence"] >= 0.05), key=lambda t: -t["existence"])
     counts = cold_table_counts(run)
@@ -218,6 +263,61 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         "draws": int(draws),
     }
     return tables, diagnostics
+
+
+def _one_copy_of_squares(samples):
+    """Samples (NumPy) with every square table (a chair) turned by whole quarter turns to
+    a heading on ``[-pi/4, pi/4]``, its legs' corners relabelled with it: the board holds
+    a square twice (``tactile_bb.models.classes``), the map once."""
+    square = np.abs(samples.table_size[..., 0] - samples.table_size[..., 1]) < 1e-6  # [N, C, K]
+    if not square.any():
+        return samples
+    theta = samples.table_pose[..., 2]
+    turns = np.where(square, np.round(theta / (math.pi / 2)), 0).astype(np.int64)  # [N, C, K]
+    pose = samples.table_pose.copy()
+    pose[..., 2] = theta - turns * (math.pi / 2)
+    parent = samples.leg_parent
+    turn_of_leg = np.where(parent >= 0, np.take_along_axis(turns, np.clip(parent, 0, None), -1), 0)
+    corner = np.where(parent >= 0, (samples.leg_corner + turn_of_leg) % 4, samples.leg_corner)
+    return eqx.tree_at(lambda s: (s.table_pose, s.leg_corner), samples, (pose, corner.astype(samples.leg_corner.dtype)))
+
+
+def summarise_posts(run: FusedRun, settings: FusedSettings) -> list[dict]:
+    """Lone legs (no active parent) of the posterior samples after burn-in, clustered
+    across samples (centres within ``match_distance``): each cluster's existence (the
+    fraction of draws holding one), mean pose and sample count, most probable first;
+    clusters of existence >= 0.05."""
+    samples = jax.tree.map(np.asarray, run.samples)
+    start = int(settings.burn_in * samples.leg_active.shape[0])
+    samples = jax.tree.map(lambda x: x[start:], samples)
+    parent = samples.leg_parent
+    held = np.take_along_axis(samples.table_active, np.clip(parent, 0, None), -1) & (parent >= 0)
+    lone = samples.leg_active & ~held  # [N, C, M]
+    draws = lone.shape[0] * lone.shape[1]
+    rows = np.argwhere(lone)
+    points = samples.leg_pose[lone]
+    draw_of = rows[:, 0] * lone.shape[1] + rows[:, 1]
+    posts = []
+    for members in _leader_clusters(points, settings.match_distance, math.pi):  # a leg's heading: any
+        heading = wrap_angle(np.angle(np.mean(np.exp(4j * points[members, 2]))) / 4, math.pi / 2)
+        posts.append({"existence": len(np.unique(draw_of[members])) / max(draws, 1),
+                      "pose": [float(points[members, 0].mean()), float(points[members, 1].mean()), float(heading)],
+                      "samples": int(len(members))})
+    return sorted((p for p in posts if p["existence"] >= 0.05), key=lambda p: -p["existence"])
+
+
+def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
+    """A cluster's size ``sizes [n, 2]`` (width, breadth of its sampled tables): mean
+    and spread, and the probability of each rival size (with the most probable)."""
+    out = {"size": [float(v) for v in sizes.mean(0)], "size_sd": [float(v) for v in sizes.std(0)]}
+    if settings.table_sizes is not None:
+        rival = np.asarray([z[:2] for z in settings.table_sizes], float)
+        which = np.argmin(np.sum((sizes[:, None] - rival[None]) ** 2, -1), 1)
+        probability = np.bincount(which, minlength=len(rival)) / len(which)
+        names = [f"{z[0]:g}x{z[1]:g}" for z in settings.table_sizes]
+        out["class"] = names[int(np.argmax(probability))]
+        out["class_probability"] = {n: float(q) for n, q in zip(names, probability)}
+    return out
 
 
 def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512) -> list[np.ndarray]:
@@ -307,7 +407,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     refused with ``CheckpointError``)."""
     stages = Stages("fused map", 4, progress)
     noise = report_noise(noise, sensor)
-    params = matched_params(arena, noise, sensor) if params is None else params
+    params = matched_params(arena, noise, sensor, settings.table_sizes is None) if params is None else params
     key = jax.random.key(seed)
     k_sense, _ = jax.random.split(key)
     k_fused = jax.random.fold_in(key, 3)
@@ -316,7 +416,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     xy, theta, contacts, sigma = simulate_reports(k_sense, arena, poses, noise, robot, sensor)
     touched = np.asarray(contacts.touched).reshape(-1)
     xy, theta = xy.reshape(-1, 2), theta.reshape(-1)
-    domain = arena_domain(poses, robot, arena.table_size)
+    domain = arena_domain(poses, robot, settings.largest_table(arena))
     free = free_space(contacts, poses, robot, domain)
     stages.end("contacts")
     model = settings.model(params)
@@ -342,7 +442,8 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     diagnostics["grid_overflow"] = grid_overflow
     walls = _wall_segments(run, model)
     stages.end("summary")
-    result = FusedResult(arena, noise, seed, poses, xy, theta, obj, tables, walls, diagnostics, settings)
+    result = FusedResult(arena, noise, seed, poses, xy, theta, obj, tables, walls, diagnostics, settings,
+                         posts=summarise_posts(run, settings))
     result.runtime_s = stages.elapsed()
     stages.begin("scoring")
     result.metrics = score_fused(result)
@@ -483,7 +584,7 @@ class FusedMapper:
                  params: ModelParams | None = None, robot: Robot = Robot()):
         self.arena, self.settings, self.robot, self.seed = arena, settings, robot, seed
         self.noise = noise_preset(noise)
-        self.params = matched_params(arena, self.noise) if params is None else params
+        self.params = matched_params(arena, self.noise, told_sizes=settings.table_sizes is None) if params is None else params
         self.model = settings.model(self.params)
         key = jax.random.key(seed)
         k_sense, _ = jax.random.split(key)
@@ -492,7 +593,7 @@ class FusedMapper:
         xy, theta, self.contacts, _ = simulate_reports(k_sense, arena, self.poses, self.noise, robot)
         self.touched = np.asarray(self.contacts.touched)  # [P, W]
         self.xy, self.theta = xy.reshape(-1, 2), theta.reshape(-1)
-        self.domain = arena_domain(self.poses, robot, arena.table_size)
+        self.domain = arena_domain(self.poses, robot, settings.largest_table(arena))
         self.states = None
         self.run = None
         self.data = None
@@ -555,19 +656,46 @@ class FusedMapper:
         touched = self.touched.reshape(-1)
         obj = np.asarray(self.contacts.obj).reshape(-1)[touched]
         result = FusedResult(self.arena, self.noise, self.seed, self.poses, self.xy[touched], self.theta[touched], obj,
-                             tables, _wall_segments(self.run, self.model), diagnostics, self.settings)
+                             tables, _wall_segments(self.run, self.model), diagnostics, self.settings,
+                             posts=summarise_posts(self.run, self.settings))
         result.metrics = score_fused(result)
         return result
 
 
 def score_fused(result: FusedResult) -> dict:
-    """Precision, recall and F1 of the confident tables over the arena's tables; centre
-    and heading errors of the matched ones; phantoms, those within a table's breadth
-    of a wall, and tables outside the walls (JSON-ready; undefined scores null)."""
-    s = result.settings
-    truth = np.asarray(result.arena.tables, float).reshape(-1, 3)
+    """Precision, recall and F1 of the confident four-legged objects over the arena's
+    tables and chairs (a match needs the right kind); centre, heading and size errors
+    of the matched ones; phantoms, those within a table's breadth of a wall, tables
+    outside the walls; the kinds confused; posts and all objects pooled (JSON-ready;
+    undefined scores null)."""
+    s, arena = result.settings, result.arena
+    # Four-legged objects: the tables, then the chairs; a match needs the right kind
+    # (a square frame is a chair's), a chair's heading counted modulo a quarter turn.
+    truth = np.asarray(list(arena.tables) + list(arena.chairs), float).reshape(-1, 3)
+    true_chair = np.arange(len(truth)) >= len(arena.tables)
+    true_sizes = np.concatenate([arena.sizes(), np.tile(np.asarray(arena.chair_size, float), (len(arena.chairs), 1))])
     predicted = result.confident_tables()
-    matches = match_tables(predicted, truth, s.match_distance, s.match_angle)
+    confident = [t for t in result.tables if t["existence"] >= s.existence_threshold]
+    found_sizes = np.asarray([t.get("size", arena.table_size) for t in confident], float).reshape(-1, 2)
+    found_chair = np.abs(found_sizes[:, 0] - found_sizes[:, 1]) < 0.5  # a square frame: a chair
+    matches = np.full(len(predicted), -1)
+    for chair in (False, True):
+        mine, theirs = np.flatnonzero(found_chair == chair), np.flatnonzero(true_chair == chair)
+        if len(mine) == 0 or len(theirs) == 0:
+            continue
+        if chair:  # headings modulo a quarter turn: compare them doubled, modulo a half
+            twice = lambda x: np.column_stack([x[:, :2], 2 * x[:, 2]])
+            sub = match_tables(twice(predicted[mine]), twice(truth[theirs]), s.match_distance, 2 * s.match_angle)
+        else:
+            sub = match_tables(predicted[mine], truth[theirs], s.match_distance, s.match_angle)
+        matches[mine] = np.where(sub >= 0, theirs[np.clip(sub, 0, None)], -1)
+    # A true object of one kind with a confident object of the other kind on it (centre
+    # within the match distance) and none of its own kind.
+    confused = 0
+    for i in range(len(truth)):
+        near = np.linalg.norm(predicted[:, :2] - truth[i, :2], axis=1).reshape(-1) < s.match_distance
+        if np.any(near & (found_chair != true_chair[i])) and not np.any(matches == i):
+            confused += 1
     # One true table matched twice counts once: the second is a phantom.
     first = np.zeros(len(matches), bool)
     seen = set()
@@ -590,11 +718,51 @@ def score_fused(result: FusedResult) -> dict:
     outside = ~inside_walls(predicted[:, :2], result.arena.walls) if len(predicted) else np.zeros(0, bool)
     matched = predicted[first]
     centre = np.linalg.norm(matched[:, :2] - truth[matches[first], :2], axis=1) if tp else np.zeros(0)
-    heading = heading_error(matched[:, 2], truth[matches[first], 2]) if tp else np.zeros(0)
+    quarter = true_chair[matches[first]] if tp else np.zeros(0, bool)
+    heading = (np.where(quarter, heading_error(2 * matched[:, 2], 2 * truth[matches[first], 2]) / 2,
+                        heading_error(matched[:, 2], truth[matches[first], 2])) if tp else np.zeros(0))
+    # Sizes of the matched tables against the truth: the mean absolute error of width
+    # and breadth, and the fraction whose most probable rival size is the true one.
+    found_size = found_sizes[first]
+    true_size = true_sizes[matches[first]] if tp else np.zeros((0, 2))
+    size_error = np.abs(found_size - true_size).mean(1) if tp else np.zeros(0)
+    if s.table_sizes is None:  # told: every table is the size the model was given
+        chosen = np.tile(np.asarray(result.arena.table_size, float), (tp, 1))
+    else:
+        chosen = np.asarray([[float(v) for v in t["class"].split("x")] for t, f in zip(confident, first) if f],
+                            float).reshape(-1, 2)
+    size_right = np.all(np.abs(chosen - true_size) < 1e-6, 1)
+    # Posts: confident lone legs within half a match distance of a true post (the
+    # nearest), each true post matched once; objects: tables and posts pooled, a match
+    # needing the right kind.
+    true_posts = np.asarray(result.arena.posts, float).reshape(-1, 3)
+    found_posts = result.confident_posts()
+    post_tp = 0
+    if len(true_posts) and len(found_posts):
+        gap = np.linalg.norm(found_posts[:, None, :2] - true_posts[None, :, :2], axis=-1)
+        taken = set()
+        for i in np.argsort(gap.min(1)):
+            j = int(np.argmin(np.where(np.isin(np.arange(len(true_posts)), list(taken)), np.inf, gap[i])))
+            if gap[i, j] < s.match_distance / 2 and j not in taken:
+                taken.add(j)
+        post_tp = len(taken)
+
+    def f1_of(found, predicted_count, true_count):
+        if predicted_count == 0 and true_count == 0:
+            return 1.0
+        return 2 * found / (predicted_count + true_count)
+
     metrics = {
         "precision": precision, "recall": recall, "f1": f1,
+        "posts": int(len(true_posts)), "map_posts": int(len(found_posts)), "posts_found": int(post_tp),
+        "post_f1": f1_of(post_tp, len(found_posts), len(true_posts)),
+        "chairs": int(true_chair.sum()), "chairs_found": int(np.sum(true_chair[matches[first]])) if tp else 0,
+        "class_confusion": confused / len(truth) if len(truth) else float("nan"),
+        "object_f1": f1_of(tp + post_tp, len(predicted) + len(found_posts), len(truth) + len(true_posts)),
         "centre_error": float(centre.mean()) if tp else float("nan"),
         "heading_error": float(heading.mean()) if tp else float("nan"),
+        "size_error": float(size_error.mean()) if tp else float("nan"),
+        "size_accuracy": float(size_right.mean()) if tp else float("nan"),
         "map_tables": int(len(predicted)), "tables": int(len(truth)), "tables_found": tp,
         "phantoms": int(len(phantoms)), "phantoms_near_walls": int(near.sum()), "tables_outside_walls": int(outside.sum()),
         "wall_pieces": int(len(result.walls)), "reports": int(len(result.reports_theta)),
@@ -603,6 +771,8 @@ def score_fused(result: FusedResult) -> dict:
                      "seed": result.seed, **dataclasses.asdict(result.settings)},
     }
     reasons = {"precision": "no table passed the existence threshold", "recall": "the arena has no table",
-               "centre_error": "no table matched", "heading_error": "no table matched"}
+               "centre_error": "no table matched", "heading_error": "no table matched",
+               "size_error": "no table matched", "size_accuracy": "no table matched",
+               "class_confusion": "the arena has no table or chair"}
     metrics["undefined"] = {k: why for k, why in reasons.items() if isinstance(metrics[k], float) and math.isnan(metrics[k])}
     return metrics

@@ -78,7 +78,7 @@ def score_mapping(result, params) -> dict:
     touched = []
     for p in range(len(result.poses)):
         obj = result.shapelet_obj[p][result.shapelet_mask[p]]
-        touched.append(sorted({int(o) // 4 for o in obj if o >= 0}))
+        touched.append(sorted({int(o) // 4 for o in obj if 0 <= o < 4 * len(truth)}))  # posts come after the tables' legs
     precision, recall, f1 = per_pose_scores(predicted, touched, truth, s.match_distance, s.match_angle)
 
     all_pred = np.concatenate([p for p in predicted if len(p)] or [np.zeros((0, 3))])

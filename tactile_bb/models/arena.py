@@ -46,6 +46,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from tactile_bb.geometry import rects_overlap_trig, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, leg_row
+from tactile_bb.models.classes import TableClasses
 from tactile_bb.models.logjoint import delta_leg_shapelet, log_joint_terms, report_spreads
 from tactile_bb.params import ModelParams
 
@@ -54,9 +55,12 @@ _QUARTER = math.pi / 2
 
 class ArenaModel(eqx.Module):
     """The model constants of the arena board: the paper's ``params`` and the new
-    factors' (lengths in dm, weights in nats)."""
+    factors' (lengths in dm, weights in nats). With ``table_classes`` a table's size
+    is one of the classes' (its prior joins the log-joint); without, every table has
+    the size of ``params``."""
 
     params: ModelParams
+    table_classes: TableClasses | None = None
     walls: bool = eqx.field(static=True, default=True)
     free_space: bool = eqx.field(static=True, default=True)
     side_rule: Literal["nearest", "soft"] = eqx.field(static=True, default="soft")
@@ -374,7 +378,7 @@ def wall_log_prior(model: ArenaModel, active) -> Float[Array, ""]:
 class ArenaTerms(eqx.Module):
     """The arena log-joint by factor group (nats)."""
 
-    structure: Float[Array, ""]  # tables, leg priors, overlaps (the paper's factors)
+    structure: Float[Array, ""]  # tables, leg priors, overlaps (the paper's factors), table classes
     shapelets: Float[Array, ""]
     walls: Float[Array, ""]  # priors and overlaps of the wall pieces, tables crossing them
     free: Float[Array, ""]
@@ -453,7 +457,13 @@ def arena_log_joint_terms(model: ArenaModel, arena: ArenaBoard, data: ArenaData,
         + jnp.sum(jax.vmap(lambda p, w, a: leg_wall_conflicts(model, p, w, a, arena.wall_pose, arena.wall_active))(
             board.leg_pose, board.leg_width, board.leg_active)))
     walls = wall_prior + (wall_pairs + crossings) * jnp.log(params.eps_o)
-    return ArenaTerms(paper.total, shapelet_part, walls, free)
+    structure = paper.total
+    if model.table_classes is not None:
+        classes = model.table_classes
+        structure = (structure + classes.log_prior_sum(board.table_size, board.table_active)
+                     + jnp.sum(classes.leg_width_log_priors(params.sigma_w, board.leg_active, board.leg_parent,
+                                                            board.table_active, board.table_size)))
+    return ArenaTerms(structure, shapelet_part, walls, free)
 
 
 def arena_log_joint(model: ArenaModel, arena: ArenaBoard, data: ArenaData, cause_sums=None) -> Float[Array, ""]:

@@ -125,16 +125,17 @@ def _ray_wall(origin, angle, wall, length):
 
 def whisker_contacts(robot: Robot, poses: Float[Array, "P 3"], legs: Float[Array, "L 3"], leg_width,
                      walls: Float[Array, "N 4"]) -> Contacts:
-    """First contact of every whisker during the body whisk, for every pose."""
+    """First contact of every whisker during the body whisk, for every pose (``leg_width``
+    in dm: one for every leg, or each leg's ``[L]``)."""
     psi = jnp.linspace(-robot.sweep, robot.sweep, robot.sweep_samples)
     rim = jnp.asarray(robot.whisker_angles)
-    half = jnp.asarray(leg_width) / 2
+    half = jnp.broadcast_to(jnp.asarray(leg_width) / 2, legs.shape[:1])  # one leg width, or each leg's [L]
 
     def one(pose, whisker_angle):
         def at(psi_k):
             heading = pose[2] + psi_k + whisker_angle
             base = pose[:2] + robot.radius * jnp.stack([jnp.cos(heading), jnp.sin(heading)])
-            t_legs, n_legs = jax.vmap(lambda lp: _ray_square(base, heading, lp, half, robot.whisker_length))(legs)
+            t_legs, n_legs = jax.vmap(lambda lp, h: _ray_square(base, heading, lp, h, robot.whisker_length))(legs, half)
             t_walls, n_walls = jax.vmap(lambda w: _ray_wall(base, heading, w, robot.whisker_length))(walls)
             t_all = jnp.concatenate([t_legs, t_walls])
             n_all = jnp.concatenate([n_legs, n_walls])
