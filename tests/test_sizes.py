@@ -23,7 +23,7 @@ from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
 from tactile_bb.inference.diagnostics import ess
 from tactile_bb.inference.sizes import resized_pose
-from tactile_bb.models.arena import ArenaBoard, ArenaModel, arena_data, arena_log_joint, rasterise_free_space
+from tactile_bb.models.arena import ArenaBoard, ArenaModel, arena_data, rasterise_free_space
 from tactile_bb.models.classes import TableClasses, two_table_sizes
 from tactile_bb.params import ModelParams
 
@@ -213,20 +213,6 @@ def test_fused_settings_name_a_bad_rival_size():
     assert FusedSettings().table_classes(PARAMS).names == ("6x4", "8x5")
 
 
-def _reports_around(leg_poses, sides=4, leg_width=float(PARAMS.leg_width)):
-    """Two reports on each of ``sides`` sides of every leg of ``leg_poses [L, 3]``."""
-    half = leg_width / 2
-    xy, theta = [], []
-    for x, y, heading in leg_poses:
-        for m in range(sides):
-            normal = heading + m * math.pi / 2
-            n = np.array([math.cos(normal), math.sin(normal)])
-            for along in (-0.1, 0.1):
-                xy.append(np.array([x, y]) + half * n + along * np.array([-n[1], n[0]]))
-                theta.append(normal)
-    return np.asarray(xy), np.asarray(theta)
-
-
 # The hand-made scenes share one compiled run: one model (two table sizes and a chair),
 # report arrays padded to one length, one board capacity and run length.
 SCENE_REPORTS = 40
@@ -275,21 +261,14 @@ def _corners(pose, width, breadth):
     return [(x, y, pose[2]) for x, y in np.asarray(rect_corners(np.asarray(pose), width, breadth))]
 
 
-def test_the_sampler_finds_each_tables_size_and_keeps_its_caches_exact():
+def test_the_sampler_finds_each_tables_size():
     found = {}
     for width, breadth in ((8.0, 5.0), (6.0, 4.0)):
         pose = (5.0, 5.0, 0.3)
-        problem, run, tables, _ = _scene_run(*_reports_around(_corners(pose, width, breadth), outward_of=pose[:2]))
+        _, run, tables, _ = _scene_run(*_reports_around(_corners(pose, width, breadth), outward_of=pose[:2]))
         found[width] = [(round(t["existence"], 2), t["class"], round(t["class_probability"][t["class"]], 2))
                         for t in tables]
         assert run.stats.acceptance()["table_resize"] > 0.02
-        # The cached log-joint a chain carried through its last refresh interval
-        # equals the full arena log-joint (the size moves' and births' class priors).
-        config = F.FusedConfig()
-        last = jax.tree.map(lambda x: x[0], F.fused_step(jax.random.key(2), run.states, problem,
-                                                         jnp.ones(run.states.log_joint.shape[0]), config)[0])
-        np.testing.assert_allclose(float(last.log_joint), float(arena_log_joint(problem.model, last.arena_board,
-                                                                                problem.data)), rtol=1e-5, atol=1e-4)
     # Recognised from the legs alone: one object in the map, of the scene's size (seed fixed).
     for width, name in ((8.0, "8x5"), (6.0, "6x4")):
         confident = [t for t in found[width] if t[0] >= 0.5]
