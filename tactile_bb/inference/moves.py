@@ -97,6 +97,15 @@ def draw_child_birth_death(key, state: BoardChain, problem: BoardProblem, config
                      ratio, valid, 1, overflow=birth & full & (n_tables > 0))
 
 
+def without_table(board: Board, k, remove=True):
+    """The board with table ``k``'s children orphaned (where ``remove``), as rule A of a
+    birth, a death or a resize reads it: ``(board, its orphans [M], the children [M])``."""
+    children = remove & board.leg_active & (board.leg_parent == k)
+    before = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board,
+                         (jnp.where(children, -1, board.leg_parent), jnp.where(children, -1, board.leg_corner)))
+    return before, _orphans(board) | children, children
+
+
 def adoption(board: Board, table_pose, table_size, k, orphans, radius):
     """Deterministic rule A(T): every orphan leg within ``radius`` of a corner of the
     table joins it at its nearest corner. Returns the new (parent, corner) arrays."""
@@ -122,7 +131,6 @@ def draw_table_birth_death(key, state: BoardChain, problem: BoardProblem, config
     # direction only selects the inputs (which orphans, which pose, which slot).
     k_dir, k_pose, k_pick = jax.random.split(key, 3)
     board, params = state.board, problem.params
-    orphans = _orphans(board)
     n_tables = jnp.sum(board.table_active)
     birth = jax.random.bernoulli(k_dir)
     free, full = _first_free(board.table_active)
@@ -139,11 +147,8 @@ def draw_table_birth_death(key, state: BoardChain, problem: BoardProblem, config
         log_q_class = -jnp.log(float(classes.num_classes))
     # A death orphans the victim's children; the board before a birth is the board
     # after the death, so both sides weigh the same orphans by the same rule.
-    children = ~birth & board.leg_active & (board.leg_parent == victim)
-    before_parent = jnp.where(children, -1, board.leg_parent)
-    before_corner = jnp.where(children, -1, board.leg_corner)
-    before_orphans = orphans | children
-    before = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board, (before_parent, before_corner))
+    before, before_orphans, children = without_table(board, victim, ~birth)
+    before_parent, before_corner = before.leg_parent, before.leg_corner
     components = Q.table_components(before, before_orphans, size, config.scales)
     born = Q.sample_table(k_pose, before, components, size, config.scales, problem.domain, problem.table_candidates)
     slot = jnp.where(birth, free, victim)

@@ -19,15 +19,13 @@ is an involution on the states where it is valid.
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from tactile_bb.geometry import CORNER_SIGNS
 from tactile_bb.inference import proposals as Q
-from tactile_bb.inference.blackboard import (BoardChain, BoardProblem, Draft, SamplerConfig, _orphans, leg_draft,
-                                             table_draft)
-from tactile_bb.inference.moves import adoption
+from tactile_bb.inference.blackboard import BoardChain, BoardProblem, Draft, SamplerConfig, leg_draft, table_draft
+from tactile_bb.inference.moves import adoption, without_table
 from tactile_bb.models import LegRow, TableRow, leg_row, table_row
 
 
@@ -57,11 +55,7 @@ def draw_table_resize(key, state: BoardChain, problem: BoardProblem, config: Sam
     anchor = jax.random.randint(k_anchor, (), 0, 4)
     pose = resized_pose(old.pose, old.size, new_size, anchor)
     # The board without the table: its children orphaned, as both sides' rule A reads it.
-    children = board.leg_active & (board.leg_parent == k)
-    before_parent = jnp.where(children, -1, board.leg_parent)
-    before = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner), board,
-                         (before_parent, jnp.where(children, -1, board.leg_corner)))
-    before_orphans = _orphans(board) | children
+    before, before_orphans, children = without_table(board, k)
     parent, corner, _ = adoption(before, pose, new_size, k, before_orphans, config.adopt_radius)
     back_parent, back_corner, _ = adoption(before, old.pose, old.size, k, before_orphans, config.adopt_radius)
     reversible = jnp.all((back_parent == board.leg_parent) & jnp.where(children, back_corner == board.leg_corner, True))
