@@ -233,8 +233,6 @@ def cmd_arena(args) -> int:
     sizes = None if args.sizes is None else _table_sizes(args.sizes)
     if args.paper and (sizes is not None or args.chairs or args.posts):
         raise ValueError("arena: --sizes, --chairs and --posts make a --random arena")
-    if sizes is not None and any(len(z) != 2 for z in sizes):
-        raise ValueError("--sizes: a random arena's tables share the leg width: give width x breadth only")
     arena = paper_arena() if args.paper else random_arena(args.seed, args.tables, sizes=sizes, num_chairs=args.chairs,
                                                           num_posts=args.posts)
     save_arena(arena, args.out)
@@ -320,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arenas", type=int, default=20, help="random six-table arenas beside the paper's")
     p.add_argument("--noise", default="noiseless,realistic,noisy")
     p.add_argument("--modes", default="", help="comma-separated subset of paper,no_walls,no_free_space,nearest_side,all,told_sizes")
-    p.add_argument("--sizes", default=None, help="table sizes the random arenas mix, e.g. '6x4,8x5' (dm)")
+    p.add_argument("--sizes", default=None, help="table sizes the random arenas mix, e.g. '6x4,8x5x0.6' (dm; a third number is the leg width)")
     p.add_argument("--chairs", type=_count, default=0, help="chairs in each random arena")
     p.add_argument("--posts", type=_count, default=0, help="lone legs in each random arena")
     p.add_argument("--classes", default=None,
@@ -356,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper", action="store_true")
     p.add_argument("--random", action="store_true")
     p.add_argument("--tables", type=int, default=6)
-    p.add_argument("--sizes", default=None, help="table sizes to mix, e.g. '6x4,8x5' (dm; one drawn per table)")
+    p.add_argument("--sizes", default=None, help="table sizes to mix, e.g. '6x4,8x5x0.6' (dm; one drawn per table; a third number is its leg width)")
     p.add_argument("--chairs", type=_count, default=0, help="chairs (4 x 4 dm frames, 0.3 dm legs)")
     p.add_argument("--posts", type=_count, default=0, help="lone legs")
     p.add_argument("--seed", type=_seed, default=0)

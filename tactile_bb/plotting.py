@@ -32,8 +32,10 @@ def draw_table(ax, pose, size, leg_width, color="k", alpha=1.0, lw=1.0, legs=Tru
 def draw_arena(ax, arena, color="0.2"):
     for x1, y1, x2, y2 in arena.walls:
         ax.plot([x1, x2], [y1, y2], color=color, lw=2)
-    for t, size in zip(arena.tables, arena.sizes()):
-        draw_table(ax, t, size, arena.leg_width, color=color, lw=2)
+    for t, size, leg in zip(arena.tables, arena.sizes(), arena.table_legs()):
+        draw_table(ax, t, size, leg, color=color, lw=2)
+    for c in arena.chairs:
+        draw_table(ax, c, arena.chair_size, arena.chair_leg_width, color=color, lw=1)
     for p in getattr(arena, "posts", ()):
         _square(ax, p, arena.leg_width, fill=True, facecolor=color, lw=0)
     xmin, xmax, ymin, ymax = arena.bounds

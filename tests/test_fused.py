@@ -16,7 +16,7 @@ from tactile_bb.mapping.fused import (FusedSettings, _leader_clusters, fused_con
 from tactile_bb.mapping.scoring import heading_error
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
-                                     delta_wall_local, local_cause_sums, rasterise_free_space,
+                                     delta_swap_local, delta_wall_local, local_cause_sums, rasterise_free_space,
                                      shapelet_cause_sums)
 from tactile_bb.inference.sizes import leg_prior_delta
 from tactile_bb.models.classes import tables_and_chairs
@@ -67,6 +67,14 @@ def _wall_move(model, data, arena, sums, w, pose):
 
 
 @jax.jit
+def _swap_move(model, data, arena, sums, j, new, w, pose, active):
+    d_local, change, covered, _ = delta_swap_local(model, data, arena, sums, j, new, w, pose, active, 9.0)
+    after = ArenaBoard(set_leg(arena.board, j, new), arena.wall_pose.at[w].set(pose), arena.wall_active.at[w].set(active))
+    widths = leg_prior_delta(F.FusedProblem(model, data), arena.board, j, new)
+    return delta_leg_structure(model.params, arena.board, j, new) + d_local + widths, change, covered, after
+
+
+@jax.jit
 def _table_move(model, data, arena, sums, lj, row):
     state = F.FusedState(arena.board, arena.wall_pose, arena.wall_active, sums, jnp.zeros(8, bool), lj)
     delta = (delta_table(model.params, arena.board, 0, row, arena.board.leg_parent, arena.board.leg_corner)
@@ -97,23 +105,41 @@ def test_local_deltas_match_the_full_log_joint(spreads, classes):
     sums = shapelet_cause_sums(model, arena, data.shapelets)
     lj = arena_log_joint(model, arena, data)
     checked = 0
-    for step in range(12):
-        if step % 3 == 0:  # a leg: birth near a report, or a move
-            j = step // 3 % 4
+    # Leg, wall, table and leg-wall swap steps in turn; the swaps trade leg 0 for piece
+    # 5 and back, leg 2 for piece 6, and the first piece for a leg in slot 4.
+    swaps = ((0, 5, True), (0, 5, False), (2, 6, True), (4, 0, False))
+    for step in range(16):
+        if step % 4 == 0:  # a leg: birth near a report, or a move
+            j = step // 4 % 4
             pose = jnp.asarray([5.0, 5.0, 0.0] + rng.normal(0, [0.1, 0.1, 0.05]))
             width = 0.3 if classes is not None and step % 2 else float(PARAMS.leg_width)  # the leg-width priors
             new = LegRow(pose, jnp.asarray(width), jnp.zeros(()), jnp.int32(0 if j == 1 else -1),
                          jnp.int32(2 if j == 1 else -1), jnp.asarray(True))
             delta, change, covered, after = _leg_move(model, data, arena, sums, j, new)
-        elif step % 3 == 1:  # a wall piece: birth or move along the wall
-            w = step // 3 % 3
+        elif step % 4 == 1:  # a wall piece: birth or move along the wall
+            w = step // 4 % 3
             pose = jnp.asarray([1.0 + 0.5 * w, 0.0, math.pi / 2] + rng.normal(0, [0.05, 0.05, 0.03]))
             delta, change, covered, after = _wall_move(model, data, arena, sums, w, pose)
-        else:  # the table moves: the paper's delta plus its conflicts with the walls (and its class prior)
-            size = PARAMS.table_size if classes is None else classes.sizes[step // 3 % 3]
+        elif step % 4 == 2:  # the table moves: the paper's delta plus its conflicts with the walls (and its class prior)
+            size = PARAMS.table_size if classes is None else classes.sizes[step // 4 % 3]
             row = TableRow(jnp.asarray([4.0, 3.0, 0.1] + rng.normal(0, [0.5, 0.5, 0.1])), size,
                            jnp.zeros(()), jnp.asarray(True))
             (delta, after), change, covered = _table_move(model, data, arena, sums, lj, row), None, True
+        else:  # a leg traded for a piece on its face, or a piece for a leg behind it
+            j, w, to_wall = swaps[step // 4]
+            if to_wall:
+                leg = arena.board.leg_pose[j]
+                phi = float(leg[2]) + math.pi / 2 + rng.normal(0, 0.05)
+                face = np.asarray(leg[:2]) + (0.27 * np.array([math.cos(phi), math.sin(phi)]))
+                pose, new = jnp.asarray([*face, phi]), LegRow(leg, arena.board.leg_width[j], jnp.zeros(()),
+                                                               jnp.int32(-1), jnp.int32(-1), jnp.asarray(False))
+            else:
+                wall = np.asarray(arena.wall_pose[w])
+                behind = wall[:2] - 0.25 * np.array([math.cos(wall[2]), math.sin(wall[2])])
+                pose = arena.wall_pose[w]
+                new = LegRow(jnp.asarray([*behind, rng.normal(0, 0.05)]), jnp.asarray(float(PARAMS.leg_width)),
+                             jnp.zeros(()), jnp.int32(-1), jnp.int32(-1), jnp.asarray(True))
+            delta, change, covered, after = _swap_move(model, data, arena, sums, j, new, w, pose, jnp.asarray(to_wall))
         assert bool(covered)
         full_lj, local_lj, full_sums, local_sums, updated = _recomputed(model, data, after, sums, change)
         # In float64 (the suite enables x64) a difference of two log-joints of about
@@ -129,7 +155,7 @@ def test_local_deltas_match_the_full_log_joint(spreads, classes):
             assert np.all(index[index >= 0] < data.shapelets.capacity)
         arena, lj = after, full_lj
         checked += 1
-    assert checked == 12
+    assert checked == 16
 
 
 def test_a_wall_pieces_overlap_is_counted_alike_by_the_move_and_the_full_joint():
@@ -189,6 +215,26 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
     both = F.concatenate_runs(run, more)
     assert both.samples.table_active.shape[0] == 120
     np.testing.assert_array_equal(np.asarray(both.stats.proposed), np.asarray(run.stats.proposed + more.stats.proposed))
+
+
+def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
+    # The swap's side probabilities follow the reports: a leg at the wall's reports
+    # (normals +y) puts its piece on its +y side; a leg far from any report, uniformly.
+    model, data = _scene()
+    problem, config = F.FusedProblem(model, data), F.FusedConfig()
+    at_wall = np.asarray(F.swap_side_probabilities(problem, jnp.array([1.0, -0.25, 0.0]), config))
+    assert np.argmax(at_wall) == 1 and at_wall[1] > 0.95, at_wall
+    nowhere = np.asarray(F.swap_side_probabilities(problem, jnp.array([8.0, -2.0, 0.3]), config))
+    np.testing.assert_allclose(nowhere, 0.25)
+    # The heading density given the leg is normalised over a turn.
+    phi = jnp.linspace(-math.pi, math.pi, 20001)[:-1]
+    density = jnp.exp(jax.vmap(lambda p: F.log_swap_heading(problem, jnp.array([1.0, -0.25, 0.0]), p, config))(phi))
+    np.testing.assert_allclose(float(jnp.sum(density) * (2 * math.pi / 20000)), 1.0, rtol=1e-6)
+
+
+def test_the_leg_wall_swap_runs_in_the_scene(scene_runs):
+    swaps = [run.stats.acceptance()["leg_wall_swap"] for run in scene_runs.values()]
+    assert max(swaps) > 0, swaps
 
 
 def test_proposal_spreads_follow_the_models_noise():
@@ -317,6 +363,13 @@ def test_leader_clusters_equal_recounting_every_round():
     for a, b in zip(got, expected):
         np.testing.assert_array_equal(a, b)
     assert _leader_clusters(np.zeros((0, 3)), 1.0, 0.25) == []
+    # A square (a chair) near the end of its quarter-turn range: its samples land on both
+    # sides of it (0.74 and 0.74 - pi/2), and are one chair; two rectangles so turned are not one.
+    rng = np.random.default_rng(1)
+    chair = np.column_stack([rng.normal(5.0, 0.02, (40, 2)), 0.74 + rng.normal(0, 0.02, 40)])
+    chair[::3, 2] -= math.pi / 2
+    assert len(_leader_clusters(chair, 1.0, 0.25, square=np.ones(40, bool))) == 1
+    assert len(_leader_clusters(chair, 1.0, 0.25)) == 2
 
 
 def wrap(angle):

@@ -1,5 +1,5 @@
 """The fused sampler on a tiny arena board (one table, one leg, one wall-piece slot;
-a swept region), every move on, under tempering: structure frequencies at both rungs
+a swept region), every move on (the leg-wall swap too), under tempering: structure frequencies at both rungs
 against an independent importance-sampling answer (``arena_problem``).
 
 Tolerance: every structure at every rung must lie within ``Z`` combined standard
@@ -44,9 +44,10 @@ def test_fused_structure_frequencies_match_the_arena_answer():
     p, se = exact.probabilities(0, 1_000_000, BETAS)
     codes, run_stats = _structure_codes(problem, config, num_chains=1000, num_steps=4000, seed=1)
     assert np.all(codes >= 0), "a chain visited a structure outside the six of this scene"
-    # Every new move ran and was accepted: wall births, deaths and walks, and rung swaps.
+    # Every new move ran and was accepted: wall births, deaths and walks, the leg-wall
+    # swap, and rung swaps.
     acceptance = run_stats.acceptance()
-    assert acceptance["wall_birth_death"] > 0.01 and acceptance["wall_walk"] > 0.01, acceptance
+    assert min(acceptance[m] for m in ("wall_birth_death", "wall_walk", "leg_wall_swap")) > 0.01, acceptance
     assert run_stats.swap_rates()[0] > 0.01
     failures = []
     for r, beta in enumerate(BETAS):

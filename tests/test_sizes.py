@@ -169,6 +169,27 @@ def test_sizes_and_leg_widths_on_the_tiny_board_match_the_arena_answer_long():
     _exactness(walls=True, n=1_000_000, num_chains=1000, num_steps=4000, burn_in=1000, seed=100)
 
 
+def test_reports_feel_each_legs_own_width():
+    # A chair's legs are 0.3 dm wide and a post's 0.5: every noiseless contact lies on
+    # the perimeter of its own leg's square (a shared width once put the chair's
+    # contacts 0.1 dm off its legs).
+    from tactile_bb.mapping.per_pose import simulate_reports
+    from tactile_bb.sim.arena import Arena, pose_grid
+    from tactile_bb.sim.contacts import noise_preset
+
+    arena = Arena((), chairs=((12.0, 12.0, 0.2),), posts=((17.6, 19.8, 0.3),))
+    _, _, contacts, _ = simulate_reports(jax.random.key(0), arena, pose_grid(arena, 6, 6, 4), noise_preset("noiseless"))
+    touched, obj = np.asarray(contacts.touched), np.asarray(contacts.obj)
+    point = np.asarray(contacts.point)[touched & (obj >= 0)]
+    leg = arena.leg_poses()[obj[touched & (obj >= 0)]]
+    c, s = np.cos(leg[:, 2]), np.sin(leg[:, 2])
+    d = point - leg[:, :2]
+    half_extent = np.maximum(np.abs(c * d[:, 0] + s * d[:, 1]), np.abs(c * d[:, 1] - s * d[:, 0]))
+    widths = arena.leg_widths()[obj[touched & (obj >= 0)]]
+    assert set(np.unique(widths)) == {0.3, 0.5}, "both kinds of leg should be felt"
+    np.testing.assert_allclose(half_extent, widths / 2, atol=1e-4)
+
+
 def test_arena_tables_carry_their_own_size():
     from tactile_bb.sim.arena import Arena, arena_from_json, random_arena
 
@@ -200,6 +221,19 @@ def test_arena_tables_carry_their_own_size():
         Arena((), posts=((10.0, 10.0, 0.0), (10.2, 10.0, 0.0)))
     with pytest.raises(ValueError, match=r"tables\[0\] and chairs\[0\] overlap"):
         Arena(((10.0, 10.0, 0.0),), chairs=((11.0, 10.0, 0.0),))
+    # Each table's own leg width: kept through the file, felt by its legs, named when bad.
+    legs = Arena(((7.0, 7.5, 0.0), (20.0, 20.0, 0.3)), table_leg_widths=(0.5, 0.8))
+    assert arena_from_json(legs.to_json()) == legs
+    np.testing.assert_allclose(legs.leg_widths(), [0.5] * 4 + [0.8] * 4)
+    data = legs.to_json()
+    data["tables"][1]["leg_width"] = "wide"
+    with pytest.raises(ValueError, match=r"tables\[1\]\.leg_width"):
+        arena_from_json(data)
+    with pytest.raises(ValueError, match=r"tables\[0\]\.leg_width"):
+        Arena(((7.0, 7.5, 0.0),), table_leg_widths=(-0.5,))
+    drawn = random_arena(5, sizes=[(6.0, 4.0), (8.0, 5.0, 0.8)])
+    assert {(tuple(z), w) for z, w in zip(drawn.table_sizes, drawn.table_leg_widths)} == {((6.0, 4.0), 0.5),
+                                                                                         ((8.0, 5.0), 0.8)}
 
 
 def test_fused_settings_name_a_bad_rival_size():

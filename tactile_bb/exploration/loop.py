@@ -107,7 +107,7 @@ def blocked_poses(arena: Arena, poses: np.ndarray, robot: Robot, table_tops_bloc
     """``[P]`` poses the robot cannot stand at: its body would overlap a leg or lie
     outside the walls' box, or (``table_tops_block``) it would stand under a table."""
     legs = arena.leg_poses()
-    reach = robot.radius + arena.leg_width / math.sqrt(2)
+    reach = robot.radius + arena.leg_widths() / math.sqrt(2)  # [L], each leg's half-diagonal
     near_leg = np.zeros(len(poses), bool)
     if len(legs):
         near_leg = np.any(np.linalg.norm(poses[:, None, :2] - legs[None, :, :2], axis=-1) < reach, -1)
@@ -119,13 +119,12 @@ def blocked_poses(arena: Arena, poses: np.ndarray, robot: Robot, table_tops_bloc
 
 
 def _under_table(arena: Arena, points: np.ndarray) -> np.ndarray:
-    width, breadth = arena.table_size
     out = np.zeros(len(points), bool)
-    for table in arena.tables:
+    for table, (width, breadth), leg in zip(arena.tables, arena.sizes(), arena.table_legs()):
         c, s = math.cos(table[2]), math.sin(table[2])
         d = points - np.asarray(table[:2])
-        out |= (np.abs(c * d[:, 0] + s * d[:, 1]) <= (width + arena.leg_width) / 2) & (
-            np.abs(c * d[:, 1] - s * d[:, 0]) <= (breadth + arena.leg_width) / 2)
+        out |= (np.abs(c * d[:, 0] + s * d[:, 1]) <= (width + leg) / 2) & (
+            np.abs(c * d[:, 1] - s * d[:, 0]) <= (breadth + leg) / 2)
     return out
 
 
@@ -137,7 +136,7 @@ def path_clear(arena: Arena, start: np.ndarray, end: np.ndarray, robot: Robot, t
     points = start[None, :2] + t * (end[:2] - start[:2])[None]
     legs = arena.leg_poses()
     if len(legs) and np.any(np.linalg.norm(points[:, None] - legs[None, :, :2], axis=-1)
-                            < robot.radius + arena.leg_width / math.sqrt(2)):
+                            < robot.radius + arena.leg_widths() / math.sqrt(2)):
         return False
     return not (table_tops_block and _under_table(arena, points).any())
 

@@ -1,6 +1,7 @@
 """Reversible-jump sampling of the arena's board (``tactile_bb.models.arena``): the
-blackboard's moves plus wall-piece births, deaths and walks, each touching only its
-Markov blanket, under parallel tempering.
+blackboard's moves plus wall-piece births, deaths and walks, a swap of a lone leg for
+a wall piece on its face (and back), and size moves, each touching only its Markov
+blanket, under parallel tempering.
 
 Cost. A leg or wall move reads the shapelets of the 3 x 3 grid cells around it (at
 most 9 C for cell capacity C) and the board's columns (O(M + K + W)); a table move
@@ -24,6 +25,7 @@ the new data).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -42,27 +44,33 @@ from tactile_bb.inference.diagnostics import acceptance_rates
 from tactile_bb.inference.tempering import rung_of_state, swap_rungs
 from tactile_bb.models import Board, LegRow, TableRow, canonical_board, delta_leg_structure, leg_row, table_row
 from tactile_bb.models.arena import (ArenaBoard, ArenaData, ArenaModel, BlockChange, arena_log_joint, block_shapelets,
-                                     delta_leg_local,
+                                     delta_leg_local, delta_swap_local,
                                      delta_wall_local, leg_links_local, local_cause_sums,
                                      table_wall_conflicts)
 
 MOVES = ("leg_birth_death", "child_birth_death", "table_birth_death", "reparent", "leg_walk", "table_walk",
-         "wall_birth_death", "wall_walk", "table_resize", "leg_resize")
+         "wall_birth_death", "wall_walk", "table_resize", "leg_resize", "leg_wall_swap")
 NUM_MOVES = len(MOVES)
 _TRUNC = 3.0  # shapelet-driven kernels end at three spreads: their densities stay local
+_QUARTER = math.pi / 2
 
 
 class FusedConfig(eqx.Module):
-    """Static settings of the arena sampler: the blackboard's (``base``) and the wall
-    proposals' spreads (dm, rad)."""
+    """Static settings of the arena sampler: the blackboard's (``base``), the wall
+    proposals' spreads and the leg-wall swap's (dm, rad): its piece lies within
+    ``swap_along`` of the leg's face along it, a truncated normal ``swap_normal_xy``
+    off it, and faces a side of the leg give or take ``swap_theta``."""
 
     base: bb.SamplerConfig = eqx.field(static=True, default=bb.SamplerConfig())
     move_probs: tuple[float, ...] = eqx.field(static=True,
-                                              default=(0.16, 0.1, 0.14, 0.06, 0.14, 0.1, 0.14, 0.16, 0.08, 0.06))
+                                              default=(0.15, 0.1, 0.13, 0.06, 0.13, 0.1, 0.13, 0.14, 0.07, 0.05, 0.04))
     wall_normal_xy: float = eqx.field(static=True, default=0.05)
     wall_theta: float = eqx.field(static=True, default=0.05)
     wall_walk_xy: float = eqx.field(static=True, default=0.05)
     wall_walk_theta: float = eqx.field(static=True, default=0.03)
+    swap_along: float = eqx.field(static=True, default=0.3)
+    swap_normal_xy: float = eqx.field(static=True, default=0.05)
+    swap_theta: float = eqx.field(static=True, default=0.05)
     refresh_every: int = eqx.field(static=True, default=500)
 
     def __check_init__(self):
@@ -75,7 +83,7 @@ class FusedConfig(eqx.Module):
         """The move weights with the wall moves off when the model has no walls, the
         size move off when its tables have one size, and the leg-width move when its
         legs have one width."""
-        off = set() if model.walls else {6, 7}
+        off = set() if model.walls else {6, 7, 10}
         classes = model.table_classes
         if classes is None or classes.num_classes < 2:
             off.add(8)
@@ -84,8 +92,7 @@ class FusedConfig(eqx.Module):
         if not off:
             return self
         probs = tuple(0.0 if i in off else p for i, p in enumerate(self.move_probs))
-        return FusedConfig(self.base, probs, self.wall_normal_xy, self.wall_theta, self.wall_walk_xy,
-                           self.wall_walk_theta, self.refresh_every)
+        return dataclasses.replace(self, move_probs=probs)
 
 
 class FusedProblem(bb.BoardProblem):
@@ -182,15 +189,17 @@ def _from_bb(problem, state: FusedState, verdict: bb.Verdict) -> FusedVerdict:
 
 
 class FusedDraft(eqx.Module):
-    """A blackboard draft with the wall piece a wall move writes (slot in ``base``)."""
+    """A blackboard draft with the wall piece a wall move writes in ``wall_slot`` (for
+    a wall move also ``base.slot``; a leg-wall swap writes the leg in ``base.slot``)."""
 
     base: bb.Draft
+    wall_slot: Int[Array, ""]
     wall_pose: Float[Array, "3"]
     wall_active: Bool[Array, ""]
 
 
 def _no_wall(state: FusedState, draft: bb.Draft) -> FusedDraft:
-    return FusedDraft(draft, state.wall_pose[0], jnp.asarray(False))
+    return FusedDraft(draft, jnp.int32(state.wall_pose.shape[0]), state.wall_pose[0], jnp.asarray(False))
 
 
 def evaluate_leg(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
@@ -348,7 +357,7 @@ def _wall_draft(state: FusedState, w, pose, active, log_ratio_q, valid, move: in
     base = bb.Draft(jnp.asarray(w, jnp.int32), leg_row(board, 0), table_row(board, 0), board.leg_parent,
                     board.leg_corner, jnp.asarray(log_ratio_q, board.leg_pose.dtype), jnp.asarray(valid),
                     jnp.int32(move), jnp.asarray(overflow))
-    return FusedDraft(base, pose, jnp.asarray(active))
+    return FusedDraft(base, jnp.asarray(w, jnp.int32), pose, jnp.asarray(active))
 
 
 def draw_wall_birth_death(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
@@ -417,12 +426,116 @@ def draw_leg_resize(key, state: FusedState, problem: FusedProblem, config: Fused
     return _no_wall(state, sizes.draw_leg_resize(key, state, problem, config.base, 9))
 
 
+# ------------------------------------------------------------------ leg <-> wall piece
+def swap_side_probabilities(problem: FusedProblem, leg: Float[Array, "3"], config: FusedConfig) -> Float[Array, "4"]:
+    """How likely the swap puts the piece on each side ``k`` of a leg at ``leg``
+    (normal ``h + k pi/2``): in proportion to ``0.1`` plus the reports within the cut
+    radius whose normals lie within a few ``swap_theta`` of that side's (O(9 C))."""
+    data = problem.data
+    _, safe, valid = block_shapelets(data, leg[:2])
+    sh = data.shapelets
+    near = valid & (jnp.sum((sh.xy[safe] - leg[:2]) ** 2, -1) < problem.model.cut_radius**2)
+    sides = leg[2] + _QUARTER * jnp.arange(4, dtype=leg.dtype)
+    width = 3 * config.swap_theta + 0.1  # normals within about 3 spreads of noise, and a margin
+    facing = jnp.abs(wrap_angle(sh.theta[safe][None] - sides[:, None])) < width  # [4, B]
+    score = 0.1 + jnp.sum(facing & near[None], -1)
+    return score / jnp.sum(score)
+
+
+def log_swap_heading(problem: FusedProblem, leg, phi, config: FusedConfig) -> Float[Array, ""]:
+    """Log density of the swap's piece heading ``phi`` given the leg ``leg``: a mixture
+    over the leg's sides of normals of spread ``swap_theta``, wrapped to a turn."""
+    sides = leg[2] + _QUARTER * jnp.arange(4, dtype=leg.dtype)
+    per = jax.vmap(lambda side: Q.log_wrapped_normal(phi - side, config.swap_theta, 2 * math.pi))(sides)
+    return jax.nn.logsumexp(jnp.log(swap_side_probabilities(problem, leg, config)) + per)
+
+
+def draw_leg_wall_swap(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
+    """A lone leg traded for a wall piece on one of its faces, or a piece for a lone
+    leg behind it: the jump between the two explanations of reports along a wall,
+    which a death and a birth would make only through the board without either.
+
+    Leg to piece: a uniformly chosen orphan leg; the piece faces one of the leg's four
+    sides (``swap_side_probabilities``: the sides the leg's reports face), its heading
+    off by a normal of spread ``swap_theta``, its centre
+    at ``along ~ U(-swap_along, swap_along)`` and ``off`` (a truncated normal of
+    spread ``swap_normal_xy``) from the middle of that face. Piece to leg: a uniformly
+    chosen piece; a leg of a width drawn as a birth's, heading the piece's give or take
+    the same normal (folded to a quarter turn), at the same offsets behind the piece.
+    The offsets' densities agree both ways and cancel; the headings' are
+    ``sum_k P(k | leg) N(phi - h - k pi/2)`` (wrapped) and ``WN_(pi/2)(h - phi)``. A
+    trade of leg for piece has the log proposal ratio ``log n_orphans - log(n_pieces
+    + 1) + log P(width) + WN_(pi/2)(h - phi) - log sum_k ...``, the trade back its
+    negative."""
+    k_dir, k_leg, k_wall, k_side, k_turn, k_along, k_off, k_width = jax.random.split(key, 8)
+    board, params = state.board, problem.params
+    dtype = board.leg_pose.dtype
+    to_wall = jax.random.bernoulli(k_dir)
+    j_old, num_orphans = Q.choose(k_leg, bb._orphans(board))
+    w_old, num_walls = Q.choose(k_wall, state.wall_active)
+    j_free, legs_full = bb._first_free(board.leg_active)
+    w_free, walls_full = bb._first_free(state.wall_active)
+    width, log_q_width = moves.leg_width_draw(k_width, problem, board, ~to_wall, j_old)
+    along = jax.random.uniform(k_along, (), dtype, -config.swap_along, config.swap_along)
+    off = config.swap_normal_xy * jax.random.truncated_normal(k_off, -_TRUNC, _TRUNC, (), dtype)
+    turn = config.swap_theta * jax.random.normal(k_turn, (), dtype)
+
+    def frame(phi):
+        return jnp.stack([jnp.cos(phi), jnp.sin(phi)]), jnp.stack([-jnp.sin(phi), jnp.cos(phi)])
+
+    leg = board.leg_pose[j_old]
+    side_logits = jnp.log(swap_side_probabilities(problem, leg, config))
+    phi = wrap_angle(leg[2] + _QUARTER * jax.random.categorical(k_side, side_logits) + turn)
+    n, t = frame(phi)
+    piece = jnp.concatenate([leg[:2] + (0.5 * width + off) * n + along * t, phi[None]])
+    wall = state.wall_pose[w_old]
+    n, t = frame(wall[2])
+    born = jnp.concatenate([wall[:2] - (0.5 * width + off) * n - along * t,
+                            wrap_angle(wall[2] + turn, _QUARTER)[None]])
+    # The headings' log ratio: the leg's (folded) density given the piece over the
+    # piece's given the leg, for the pair (leg, piece) of either direction.
+    pair_leg, pair_phi = jnp.where(to_wall, leg, born), jnp.where(to_wall, phi, wall[2])
+    headings = (Q.log_wrapped_normal(pair_leg[2] - pair_phi, config.swap_theta, _QUARTER)
+                - log_swap_heading(problem, pair_leg, pair_phi, config))
+    ratio = jnp.where(to_wall,
+                      jnp.log(jnp.maximum(num_orphans, 1.0)) - jnp.log(num_walls + 1.0) + headings + log_q_width,
+                      jnp.log(jnp.maximum(num_walls, 1.0)) - jnp.log(num_orphans + 1.0) - headings - log_q_width)
+    valid = jnp.where(to_wall, (num_orphans > 0) & ~walls_full, (num_walls > 0) & ~legs_full) & problem.model.walls
+    row = moves._with_width(bb._new_leg(params, jnp.where(to_wall, leg, born), -1, -1, ~to_wall), width)
+    draft = bb.leg_draft(board, jnp.where(to_wall, j_old, j_free), row, ratio, valid, 10,
+                         overflow=jnp.where(to_wall, walls_full, legs_full))
+    return FusedDraft(draft, jnp.where(to_wall, w_free, w_old), jnp.where(to_wall, piece, wall), to_wall)
+
+
+def evaluate_swap(key, state: FusedState, problem: FusedProblem, beta, config: FusedConfig, fused: FusedDraft):
+    """A leg-wall swap's verdict: the leg's structure terms and the two objects' local
+    change over one block (``delta_swap_local``)."""
+    model, data, board, base, draft = problem.model, problem.data, state.board, config.base, fused.base
+    j, new_leg = draft.slot, draft.leg
+    w, pose, active = fused.wall_slot, fused.wall_pose, fused.wall_active
+    valid = draft.valid & jnp.where(active, Q.in_domain(pose, data.domain), Q.in_domain(new_leg.pose, data.domain))
+    d_local, change, covered, wall_linked = delta_swap_local(model, data, state.arena_board, state.cause_sums, j, new_leg,
+                                                             w, pose, active, base.link_delta)
+    delta = (delta_leg_structure(model.params, board, j, new_leg) + d_local
+             + sizes.leg_prior_delta(problem, board, j, new_leg))
+    links, supported = bb.leg_move_support(base, board, state.leg_linked, j, new_leg,
+                                           leg_links_local(model, data, new_leg, base.link_delta))
+    valid = valid & covered & supported & (~active | wall_linked | (base.support == "full"))
+    accept = bb._accept(key, draft.log_ratio_q, delta, beta, valid, base)
+    verdict = FusedVerdict(
+        jnp.where(accept, j, board.max_legs), new_leg, jnp.int32(board.max_tables), table_row(board, 0),
+        board.leg_parent, board.leg_corner, jnp.where(accept, w, state.wall_pose.shape[0]), pose, active,
+        BlockChange(jnp.where(accept, change.index, -1), change.sums),
+        jnp.where(accept, links, state.leg_linked), state.log_joint + jnp.where(accept, delta, 0.0))
+    return verdict, bb.MoveInfo(draft.move, accept, valid, draft.overflow)
+
+
 DRAWS = (draw_leg_birth_death, _shared(moves.draw_child_birth_death), _shared(moves.draw_table_birth_death),
          _shared(moves.draw_reparent), _shared(moves.draw_leg_walk), _shared(moves.draw_table_walk),
-         draw_wall_birth_death, draw_wall_walk, draw_table_resize, draw_leg_resize)
-LEG, TABLE, WALL = 0, 1, 2
-MOVE_KINDS = (LEG, LEG, TABLE, LEG, LEG, TABLE, WALL, WALL, TABLE, LEG)
-EVALUATIONS = (evaluate_leg, evaluate_table, evaluate_wall)  # indexed by kind
+         draw_wall_birth_death, draw_wall_walk, draw_table_resize, draw_leg_resize, draw_leg_wall_swap)
+LEG, TABLE, WALL, SWAP = 0, 1, 2, 3
+MOVE_KINDS = (LEG, LEG, TABLE, LEG, LEG, TABLE, WALL, WALL, TABLE, LEG, SWAP)
+EVALUATIONS = (evaluate_leg, evaluate_table, evaluate_wall, evaluate_swap)  # indexed by kind
 
 
 # ------------------------------------------------------------------ states
@@ -450,9 +563,9 @@ class FusedStats(eqx.Module):
     """Move counts per type (summed over chains and steps), swap counts per rung pair,
     and capacity overflows."""
 
-    proposed: Float[Array, " 10"]
-    valid: Float[Array, " 10"]
-    accepted: Float[Array, " 10"]
+    proposed: Float[Array, " moves"]
+    valid: Float[Array, " moves"]
+    accepted: Float[Array, " moves"]
     overflow: Float[Array, ""]
     swap_accepts: Float[Array, " R1"]
     swap_attempts: Float[Array, " R1"]

@@ -219,9 +219,9 @@ def free_space(contacts, poses: np.ndarray, robot: Robot, domain, upto: int | No
     return rasterise_free_space(start, end, domain)
 
 
-def _circular_mean_pi(theta: np.ndarray) -> float:
-    """Mean heading modulo a half turn (a table's symmetry)."""
-    return float(wrap_angle(np.angle(np.mean(np.exp(2j * theta))) / 2, math.pi))
+def _circular_mean_pi(theta: np.ndarray, order: int = 2) -> float:
+    """Mean heading modulo a half turn (a table's symmetry), or modulo ``2 pi / order``."""
+    return float(wrap_angle(np.angle(np.mean(np.exp(1j * order * theta))) / order, 2 * math.pi / order))
 
 
 def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]:
@@ -239,11 +239,14 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     rows = np.argwhere(active)  # (n, c, k) of every sampled table
     points = samples.table_pose[active]
     sizes = samples.table_size[active][:, :2]  # [n, 2] width, breadth
+    square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
     draw_of = rows[:, 0] * active.shape[1] + rows[:, 1]
     tables = []
-    for members in _leader_clusters(points, settings.match_distance, settings.match_angle):
-        theta0 = _circular_mean_pi(points[members, 2])
-        unwrapped = np.column_stack([points[members, :2], theta0 + wrap_angle(points[members, 2] - theta0, math.pi)])
+    for members in _leader_clusters(points, settings.match_distance, settings.match_angle, square=square):
+        order = 4 if square[members].mean() > 0.5 else 2  # a square's headings repeat every quarter turn
+        theta0 = _circular_mean_pi(points[members, 2], order)
+        unwrapped = np.column_stack([points[members, :2],
+                                     theta0 + wrap_angle(points[members, 2] - theta0, 2 * math.pi / order)])
         cov = np.cov(unwrapped.T) if len(members) > 1 else np.zeros((3, 3))
         tables.append({"existence": len(np.unique(draw_of[members])) / draws,
                        "pose": [float(v) for v in unwrapped.mean(0)],
@@ -282,11 +285,16 @@ def _one_copy_of_squares(samples):
     return eqx.tree_at(lambda s: (s.table_pose, s.leg_corner), samples, (pose, corner.astype(samples.leg_corner.dtype)))
 
 
-def summarise_posts(run: FusedRun, settings: FusedSettings) -> list[dict]:
+def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | None = None) -> list[dict]:
     """Lone legs (no active parent) of the posterior samples after burn-in, clustered
     across samples (centres within ``match_distance``): each cluster's existence (the
     fraction of draws holding one), mean pose and sample count, most probable first;
-    clusters of existence >= 0.05."""
+    clusters of existence >= 0.05. A lone leg whose centre lies within a leg width of
+    a table's leg in the same draw is that leg counted twice (the model's soft
+    overlap penalty lets a well-felt leg carry a copy), not a post. With the arena
+    ``model`` a cluster that continues a mapped wall (its centre within two leg widths
+    behind the line of one of the map's pieces, and within half a piece and a leg
+    width of it along the line) explains that wall's reports: it is wall, not a post."""
     samples = jax.tree.map(np.asarray, run.samples)
     start = int(settings.burn_in * samples.leg_active.shape[0])
     samples = jax.tree.map(lambda x: x[start:], samples)
@@ -295,7 +303,17 @@ def summarise_posts(run: FusedRun, settings: FusedSettings) -> list[dict]:
     lone = samples.leg_active & ~held  # [N, C, M]
     draws = lone.shape[0] * lone.shape[1]
     rows = np.argwhere(lone)
-    points = samples.leg_pose[lone]
+    held = samples.leg_active & held
+
+    def copies(r):  # [L] whether lone leg r[l] lies on a held leg of its draw
+        others = samples.leg_pose[r[:, 0], r[:, 1], :, :2]  # [L, M, 2]
+        reach = 0.5 * (samples.leg_width[r[:, 0], r[:, 1], r[:, 2]][:, None] + samples.leg_width[r[:, 0], r[:, 1]])
+        distance = np.linalg.norm(others - samples.leg_pose[r[:, 0], r[:, 1], r[:, 2], None, :2], axis=-1)
+        return np.any((distance < reach) & held[r[:, 0], r[:, 1]], -1)
+
+    copy = np.concatenate([copies(rows[i:i + 4096]) for i in range(0, len(rows), 4096)] or [np.zeros(0, bool)])
+    rows = rows[~copy]
+    points = samples.leg_pose[rows[:, 0], rows[:, 1], rows[:, 2]]
     draw_of = rows[:, 0] * lone.shape[1] + rows[:, 1]
     posts = []
     for members in _leader_clusters(points, settings.match_distance, math.pi):  # a leg's heading: any
@@ -303,7 +321,20 @@ def summarise_posts(run: FusedRun, settings: FusedSettings) -> list[dict]:
         posts.append({"existence": len(np.unique(draw_of[members])) / max(draws, 1),
                       "pose": [float(points[members, 0].mean()), float(points[members, 1].mean()), float(heading)],
                       "samples": int(len(members))})
+    if model is not None and model.walls:
+        pieces = _best_walls(run)
+        width = float(np.max(samples.leg_width)) if samples.leg_width.size else 0.0
+        posts = [p for p in posts if not _continues_a_wall(np.asarray(p["pose"][:2]), pieces, model, width)]
     return sorted((p for p in posts if p["existence"] >= 0.05), key=lambda p: -p["existence"])
+
+
+def _continues_a_wall(point: np.ndarray, pieces: np.ndarray, model: ArenaModel, width: float) -> bool:
+    """Whether ``point`` stands less than ``2 width`` behind the line of one of
+    ``pieces [N, 3]`` and within ``wall_length / 2 + width`` of it along the line."""
+    n = np.stack([np.cos(pieces[:, 2]), np.sin(pieces[:, 2])], -1)
+    d = point[None] - pieces[:, :2]
+    normal, along = np.sum(d * n, -1), n[:, 0] * d[:, 1] - n[:, 1] * d[:, 0]
+    return bool(np.any((normal < 0) & (normal > -2 * width) & (np.abs(along) <= model.wall_length / 2 + width)))
 
 
 def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
@@ -320,10 +351,12 @@ def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
     return out
 
 
-def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512) -> list[np.ndarray]:
+def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512,
+                     square: np.ndarray | None = None) -> list[np.ndarray]:
     """Greedy clusters of table poses ``points [n, 3]``: the remaining pose with the
     most remaining neighbours (centre within ``max_distance``, heading within
-    ``max_angle`` modulo a half turn) leads a cluster of all of them, until none is
+    ``max_angle`` modulo a half turn, or a quarter turn between two squares where
+    ``square [n]`` says so) leads a cluster of all of them, until none is
     left. Neighbour counts are computed once, in blocks of poses sorted by x (a block
     meets only the poses in its x range), and lowered as clusters are removed: at most
     O(n^2) time and O(block n) memory, where recounting every round cost O(k n^2) for
@@ -332,11 +365,16 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     # |theta_a - theta_b| < max_angle modulo pi  <=>  cos 2(theta_a - theta_b) > cos 2 max_angle
     c2, s2 = np.cos(2 * points[:, 2]), np.sin(2 * points[:, 2])
     cos_max = math.cos(2 * max_angle) if max_angle <= math.pi / 2 else -np.inf
+    c4, s4 = np.cos(4 * points[:, 2]), np.sin(4 * points[:, 2])
+    cos_max4 = math.cos(4 * max_angle) if max_angle <= math.pi / 4 else -np.inf
+    square = np.zeros(len(points), bool) if square is None else np.asarray(square, bool)
 
     def close(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [len(a), len(b)]
         d = xy[a, None] - xy[None, b]
         near = d[..., 0] ** 2 + d[..., 1] ** 2 < max_distance ** 2
-        return near & (c2[a, None] * c2[None, b] + s2[a, None] * s2[None, b] > cos_max)
+        half_turn = c2[a, None] * c2[None, b] + s2[a, None] * s2[None, b] > cos_max
+        quarter_turn = c4[a, None] * c4[None, b] + s4[a, None] * s4[None, b] > cos_max4
+        return near & np.where(square[a, None] & square[None, b], quarter_turn, half_turn)
 
     def count(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # neighbours of cols among rows
         out = np.zeros(len(cols), np.int64)
@@ -381,14 +419,19 @@ def _cluster_legs(samples, rows) -> list[dict]:
     return legs
 
 
-def _wall_segments(run: FusedRun, model: ArenaModel) -> np.ndarray:
-    """The wall pieces of the best chain at beta = 1, as segment ends ``[N, 4]``."""
+def _best_walls(run: FusedRun) -> np.ndarray:
+    """The wall pieces ``[N, 3]`` of the best chain at beta = 1 (the map's walls)."""
     states = jax.tree.map(np.asarray, run.states)
     labels = np.asarray(run.state_of_rung)
     C = labels.shape[1]
     rows = labels[0] * C + np.arange(C)
     best = rows[int(np.argmax(states.log_joint[rows]))]
-    pose = states.wall_pose[best][states.wall_active[best]]
+    return states.wall_pose[best][states.wall_active[best]]
+
+
+def _wall_segments(run: FusedRun, model: ArenaModel) -> np.ndarray:
+    """The wall pieces of the best chain at beta = 1, as segment ends ``[N, 4]``."""
+    pose = _best_walls(run)
     t = np.stack([-np.sin(pose[:, 2]), np.cos(pose[:, 2])], -1) * model.wall_length / 2
     return np.concatenate([pose[:, :2] - t, pose[:, :2] + t], -1).reshape(-1, 4)
 
@@ -443,7 +486,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     walls = _wall_segments(run, model)
     stages.end("summary")
     result = FusedResult(arena, noise, seed, poses, xy, theta, obj, tables, walls, diagnostics, settings,
-                         posts=summarise_posts(run, settings))
+                         posts=summarise_posts(run, settings, model))
     result.runtime_s = stages.elapsed()
     stages.begin("scoring")
     result.metrics = score_fused(result)
@@ -657,7 +700,7 @@ class FusedMapper:
         obj = np.asarray(self.contacts.obj).reshape(-1)[touched]
         result = FusedResult(self.arena, self.noise, self.seed, self.poses, self.xy[touched], self.theta[touched], obj,
                              tables, _wall_segments(self.run, self.model), diagnostics, self.settings,
-                             posts=summarise_posts(self.run, self.settings))
+                             posts=summarise_posts(self.run, self.settings, self.model))
         result.metrics = score_fused(result)
         return result
 

@@ -129,7 +129,8 @@ def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, ro
     classifiers, each with its own spreads ``sigma [P, W, 2]`` (dm, rad)."""
     legs = jnp.asarray(arena.leg_poses())
     walls = jnp.asarray(np.asarray(arena.walls, float))
-    contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs, arena.leg_width, walls)
+    contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs,
+                                                           jnp.asarray(arena.leg_widths(), legs.dtype), walls)
     if sensor is None:
         xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
         sigma = None

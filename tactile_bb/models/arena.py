@@ -573,9 +573,60 @@ def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, caus
     return d_sh + d_prior + d_overlap + d_free, BlockChange(jnp.where(valid, index, -1), sums), covered, linked
 
 
+def delta_swap_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, cause_sums, j, new_leg: LegRow, w,
+                     new_pose, new_active, link_delta: float):
+    """Change of the log-joint when a leg and a wall piece trade places: leg slot ``j``
+    becomes ``new_leg`` and wall slot ``w`` becomes ``(new_pose, new_active)``, one of
+    the two active before and the other after. Everything but the leg's structure
+    terms (``delta_leg_structure``, the width prior): shapelets over one block centred
+    between the two, free space, the piece's prior and overlaps, and every leg, table
+    and piece conflict that either enters (O(9 C + M + K + W)). Returns ``(delta,
+    BlockChange, covered, linked)`` as ``delta_wall_local``: ``covered`` false when
+    the two lie further apart than the block reaches."""
+    params, board = model.params, arena.board
+    old_leg = leg_row(board, j)
+    old_pose, old_active = arena.wall_pose[w], arena.wall_active[w]
+    leg_at = jnp.where(old_leg.active, old_leg.pose, new_leg.pose)
+    wall_at = jnp.where(old_active, old_pose, new_pose)
+    centre, gap2 = block_centre(leg_at, True, wall_at, True)
+    index, safe, valid = block_shapelets(data, centre)
+    sh = data.shapelets
+    xy, theta, texture, sigma = sh.xy[safe], sh.theta[safe], sh.texture[safe], _rows(sh.sigma, safe)
+    leg_terms = lambda leg: leg_shapelet_log_terms(model, leg, xy, theta, texture, valid, sigma)
+    wall_terms = lambda pose, active: wall_shapelet_log_terms(model, pose, active, xy, theta, valid, sigma)
+    new_wall_terms = wall_terms(new_pose, new_active)
+    d_sh, sums = delta_shapelets(params, cause_sums, index, valid,
+                                 jnp.logaddexp(leg_terms(old_leg), wall_terms(old_pose, old_active)),
+                                 jnp.logaddexp(leg_terms(new_leg), new_wall_terms))
+    d_free = (leg_free_log_factor(model, data.free, new_leg.pose, new_leg.width, new_leg.active)
+              - leg_free_log_factor(model, data.free, old_leg.pose, old_leg.width, old_leg.active)
+              + wall_free_log_factor(model, data.free, new_pose, new_active)
+              - wall_free_log_factor(model, data.free, old_pose, old_active))
+    d_prior = wall_log_prior(model, new_active) - wall_log_prior(model, old_active)
+    slot_w = jnp.arange(arena.max_walls) == w
+    new_walls = jnp.where(slot_w[:, None], new_pose, arena.wall_pose), jnp.where(slot_w, new_active, arena.wall_active)
+    pairs = (wall_overlap_counts(model, arena.wall_pose, arena.wall_active, new_pose, new_active, w)
+             - wall_overlap_counts(model, arena.wall_pose, arena.wall_active, old_pose, old_active, w))
+    # Leg j against every piece before and after; the other legs and the tables against piece w.
+    own = (leg_wall_conflicts(model, new_leg.pose, new_leg.width, new_leg.active, *new_walls)
+           - leg_wall_conflicts(model, old_leg.pose, old_leg.width, old_leg.active, arena.wall_pose, arena.wall_active))
+    others = board.leg_active & (jnp.arange(board.max_legs) != j)
+    crossing = lambda pose, active: (
+        jnp.sum(jax.vmap(lambda p, z, a: table_wall_conflicts(model, p, z, a, pose[None], active[None]))(
+            board.table_pose, board.table_size, board.table_active))
+        + jnp.sum(jax.vmap(lambda p, z, a: leg_wall_conflicts(model, p, z, a, pose[None], active[None]))(
+            board.leg_pose, board.leg_width, others)))
+    conflicts = pairs + own + crossing(new_pose, new_active) - crossing(old_pose, old_active)
+    linked = new_active & jnp.any((report_spreads(params, sigma)[2] - new_wall_terms) < link_delta)
+    covered = gap2 <= (2 * model.reach) ** 2
+    return (d_sh + d_free + d_prior + conflicts * jnp.log(params.eps_o), BlockChange(jnp.where(valid, index, -1), sums),
+            covered, linked)
+
+
 __all__ = [
     "ArenaBoard", "ArenaData", "ArenaModel", "ArenaTerms", "BlockChange", "block_shapelets", "FreeSpace", "ShapeletGrid",
-    "arena_data", "arena_log_joint", "arena_log_joint_terms", "build_grid", "delta_leg_local", "delta_wall_local", "local_cause_sums",
+    "arena_data", "arena_log_joint", "arena_log_joint_terms", "build_grid", "delta_leg_local", "delta_swap_local",
+    "delta_wall_local", "local_cause_sums",
     "leg_free_log_factor", "leg_links_local", "leg_shapelet_delta", "leg_shapelet_log_terms",
     "rasterise_free_space", "shapelet_cause_sums", "table_wall_conflicts", "leg_wall_conflicts", "wall_free_log_factor", "wall_shapelet_log_terms",
 ]

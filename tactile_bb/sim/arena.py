@@ -4,10 +4,10 @@ JSON format (``load_arena`` / ``save_arena``)::
 
     {"unit": "dm",
      "tables": [{"x": 8.0, "y": 7.5, "theta": 0.3},
-                {"x": 20.0, "y": 9.0, "theta": 0.0, "size": [8.0, 5.0]}, ...],
+                {"x": 20.0, "y": 9.0, "theta": 0.0, "size": [8.0, 5.0], "leg_width": 0.6}, ...],
      "table_size": [6.0, 4.0],        # width, breadth of the leg-centre rectangle: a
                                       # table's own "size" overrides it
-     "leg_width": 0.5,
+     "leg_width": 0.5,                # a table's own "leg_width" overrides it
      "chairs": [{"x": 25.0, "y": 24.0, "theta": 0.5}, ...], # four legs on a small square frame
      "chair_size": [4.0, 4.0], "chair_leg_width": 0.3,      # (optional; these defaults)
      "posts": [{"x": 15.0, "y": 25.0, "theta": 0.2}, ...],  # lone legs of leg_width (optional)
@@ -40,7 +40,8 @@ def box_walls(width: float | int, height: float | int) -> list[list[float]]:
 @dataclass(frozen=True)
 class Arena:
     """Tables ``[(x, y, theta)]`` (dm, rad), their size (shared ``table_size``, or each
-    its own in ``table_sizes``), leg width, walls, ``posts`` ``[(x, y, theta)]``:
+    its own in ``table_sizes``), leg width (shared ``leg_width``, or each table's own in
+    ``table_leg_widths``), walls, ``posts`` ``[(x, y, theta)]``:
     lone legs of ``leg_width`` that no table holds, and ``chairs`` ``[(x, y, theta)]``:
     four legs of ``chair_leg_width`` at the corners of a ``chair_size`` frame."""
 
@@ -54,6 +55,7 @@ class Arena:
     chairs: tuple[tuple[float, float, float], ...] = ()
     chair_size: tuple[float, float] = CHAIR_SIZE
     chair_leg_width: float = CHAIR_LEG_WIDTH
+    table_leg_widths: tuple[float, ...] | None = None  # per table; None: leg_width
 
     def __post_init__(self):
         if self.unit != UNIT:
@@ -80,6 +82,13 @@ class Arena:
             for i, size in enumerate(self.table_sizes):
                 if len(size) != 2 or not all(_is_number(v) and math.isfinite(v) and v > 0 for v in size):
                     raise ValueError(f"tables[{i}].size must be [width, breadth], finite and > 0, got {size!r}")
+        if self.table_leg_widths is not None:
+            if len(self.table_leg_widths) != len(self.tables):
+                raise ValueError(f"table_leg_widths must give one leg width per table ({len(self.tables)}), "
+                                 f"got {len(self.table_leg_widths)}")
+            for i, w in enumerate(self.table_leg_widths):
+                if not (_is_number(w) and math.isfinite(w) and w > 0):
+                    raise ValueError(f"tables[{i}].leg_width must be a finite number > 0, got {w!r}")
         for i, w in enumerate(self.walls):
             if len(w) != 4 or not all(_is_number(v) and math.isfinite(v) for v in w):
                 raise ValueError(f"walls[{i}] must be finite [x1, y1, x2, y2], got {w!r}")
@@ -110,9 +119,15 @@ class Arena:
         out += [tuple(p) for p in self.posts]
         return np.asarray(out, float).reshape(-1, 3)
 
+    def table_legs(self) -> np.ndarray:
+        """``[num_tables]`` each table's leg width (dm)."""
+        if self.table_leg_widths is None:
+            return np.full(len(self.tables), float(self.leg_width))
+        return np.asarray(self.table_leg_widths, float).reshape(-1)
+
     def leg_widths(self) -> np.ndarray:
         """``[L]`` each leg's width (dm), in ``leg_poses``' order."""
-        return np.concatenate([np.full(4 * len(self.tables), self.leg_width),
+        return np.concatenate([np.repeat(self.table_legs(), 4),
                                np.full(4 * len(self.chairs), self.chair_leg_width),
                                np.full(len(self.posts), self.leg_width)])
 
@@ -121,6 +136,9 @@ class Arena:
         if self.table_sizes is not None:
             for t, size in zip(tables, self.table_sizes):
                 t["size"] = list(size)
+        if self.table_leg_widths is not None:
+            for t, width in zip(tables, self.table_leg_widths):
+                t["leg_width"] = width
         out = {"unit": self.unit, "tables": tables, "table_size": list(self.table_size), "leg_width": self.leg_width,
                "walls": [list(w) for w in self.walls]}
         if self.posts:
@@ -177,7 +195,7 @@ def _check_layout(arena: "Arena") -> None:
     if not np.all(_ray_hits(centre, _RAYS, walls)):
         raise ValueError("walls do not enclose the arena: rays from its centre escape between them")
     # Footprints: leg-centre rectangle + a leg (a post: its square).
-    objects = ([("tables", i, t, e) for i, (t, e) in enumerate(zip(arena.tables, arena.sizes() + arena.leg_width))]
+    objects = ([("tables", i, t, e) for i, (t, e) in enumerate(zip(arena.tables, arena.sizes() + arena.table_legs()[:, None]))]
                + [("chairs", i, c, np.asarray(arena.chair_size) + arena.chair_leg_width) for i, c in enumerate(arena.chairs)]
                + [("posts", i, p, np.full(2, arena.leg_width)) for i, p in enumerate(arena.posts)])
     for kind, i, t, extent in objects:
@@ -236,6 +254,8 @@ def arena_from_json(data: dict) -> Arena:
             own = t["size"]
             if not isinstance(own, list) or len(own) != 2 or not all(_is_number(v) for v in own):
                 raise ValueError(f"arena JSON: field 'tables[{i}].size' must be [width, breadth] (numbers)")
+        if "leg_width" in t and not _is_number(t["leg_width"]):
+            raise ValueError(f"arena JSON: field 'tables[{i}].leg_width' must be a number")
     size = _field(data, "table_size", list)
     if len(size) != 2 or not all(_is_number(v) for v in size):
         raise ValueError("arena JSON: field 'table_size' must be [width, breadth] (numbers)")
@@ -254,13 +274,15 @@ def arena_from_json(data: dict) -> Arena:
     if not _is_number(chair_leg):
         raise ValueError("arena JSON: field 'chair_leg_width' must be a number")
     unit = data.get("unit", UNIT)
-    own_sizes = None
+    own_sizes = own_legs = None
     if any("size" in t for t in data["tables"]):
         own_sizes = tuple(tuple(map(float, t.get("size", size))) for t in data["tables"])
+    if any("leg_width" in t for t in data["tables"]):
+        own_legs = tuple(float(t.get("leg_width", leg)) for t in data["tables"])
     try:
         return Arena(tuple(tables), (float(size[0]), float(size[1])), float(leg), tuple(tuple(map(float, w)) for w in walls),
                      unit, own_sizes, tuple(posts), tuple(chairs), (float(chair_size[0]), float(chair_size[1])),
-                     float(chair_leg))
+                     float(chair_leg), own_legs)
     except ValueError as e:
         raise ValueError(f"arena JSON: {e}") from None
 
@@ -323,7 +345,8 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
                  table_size=(6.0, 4.0), leg_width: float = 0.5, gap: float = 1.0, margin: float = 2.0,
                  sizes=None, num_chairs: int = 0, num_posts: int = 0) -> Arena:
     """Non-overlapping random tables (``gap`` dm apart, ``margin`` from the walls), of
-    ``table_size``, or each of a size drawn uniformly from ``sizes`` ``[(width, breadth), ...]``;
+    ``table_size``, or each of a size drawn uniformly from ``sizes`` ``[(width, breadth[,
+    leg width]), ...]`` (``leg_width`` where a size gives none);
     then ``num_chairs`` chairs (``CHAIR_SIZE``, ``CHAIR_LEG_WIDTH``) and ``num_posts``
     lone legs, as far from everything placed before them."""
     if num_tables < 0:
@@ -333,13 +356,16 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
             raise ValueError(f"{name} must be >= 0, got {count}")
     rng = np.random.default_rng(seed)
     choices = [tuple(map(float, table_size))] if sizes is None else [tuple(map(float, z)) for z in sizes]
-    if not choices or any(len(z) != 2 or not all(math.isfinite(v) and v > 0 for v in z) for z in choices):
-        raise ValueError(f"sizes must be a non-empty list of (width, breadth) > 0, got {sizes!r}")
+    if not choices or any(len(z) not in (2, 3) or not all(math.isfinite(v) and v > 0 for v in z) for z in choices):
+        raise ValueError(f"sizes must be a non-empty list of (width, breadth[, leg width]) > 0, got {sizes!r}")
+    own_legs = any(len(z) == 3 for z in choices)
+    choices = [z if len(z) == 3 else (*z, float(leg_width)) for z in choices]
+
     def reach_of(size):  # how far a table's centre must stay from the walls
-        return math.hypot(*size) / 2 + leg_width + margin
+        return math.hypot(*size[:2]) / 2 + size[2] + margin
 
     def extents_of(table_sizes):
-        return [(w + leg_width + gap, b + leg_width + gap) for w, b in table_sizes]
+        return [(w + leg + gap, b + leg + gap) for w, b, leg in table_sizes]
 
     def room_for(table_sizes):
         # Disjoint extents, each within its centre's box grown by its half-diagonal: more
@@ -393,9 +419,10 @@ def random_arena(seed: int, num_tables: int = 6, width: float | int = 30.0, heig
     else:
         raise ValueError(f"could not place {num_tables} tables, {num_chairs} chairs and {num_posts} posts in a "
                          f"{width} x {height} arena")
-    return Arena(tuple(tables), tuple(table_size) if own is None else own[0], leg_width,
-                 tuple(map(tuple, box_walls(width, height))), UNIT, None if own is None else tuple(own), tuple(posts),
-                 tuple(chairs))
+    return Arena(tuple(tables), tuple(table_size) if own is None else own[0][:2], leg_width,
+                 tuple(map(tuple, box_walls(width, height))), UNIT, None if own is None else tuple(z[:2] for z in own),
+                 tuple(posts), tuple(chairs),
+                 table_leg_widths=tuple(z[2] for z in own) if own is not None and own_legs else None)
 
 
 def _scatter(rng, count, extent, reach, placed, width, height):
