@@ -317,7 +317,8 @@ def test_summary_clusters_tables_across_samples(scene_runs):
             table_pose[n, c, slot] = [10.0 + wobble[c], 5.0, wrap(heading)]
             table_active[n, c, slot] = True
             leg_pose[n, c, 0] = [12.0, 7.0, 0.3]
-            leg_parent[n, c, 0], leg_corner[n, c, 0], leg_active[n, c, 0] = slot, 1, True
+            # One leg, at corner 1 of the first copy: corner 3 of the copy turned by a half turn.
+            leg_parent[n, c, 0], leg_corner[n, c, 0], leg_active[n, c, 0] = slot, 3 if n % 2 else 1, True
             if (n, c) in ((4, 0), (5, 1), (6, 0)):
                 table_pose[n, c, 2] = [20.0, 20.0, 0.0]
                 table_active[n, c, 2] = True

@@ -247,12 +247,15 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         theta0 = _circular_mean_pi(points[members, 2], order)
         unwrapped = np.column_stack([points[members, :2],
                                      theta0 + wrap_angle(points[members, 2] - theta0, 2 * math.pi / order)])
+        # Members on the far side of the heading range's end describe the same table turned
+        # by a half (a quarter, for a square) turn: their corners are relabelled with it.
+        turns = np.round((unwrapped[:, 2] - points[members, 2]) / (math.pi / 2)).astype(np.int64)
         cov = np.cov(unwrapped.T) if len(members) > 1 else np.zeros((3, 3))
         tables.append({"existence": len(np.unique(draw_of[members])) / draws,
                        "pose": [float(v) for v in unwrapped.mean(0)],
                        "covariance": np.asarray(cov, float).tolist(),
                        **_cluster_size(sizes[members], settings),
-                       "legs": _cluster_legs(samples, rows[members]), "samples": int(len(members))})
+                       "legs": _cluster_legs(samples, rows[members], turns), "samples": int(len(members))})
     tables = sorted((t for t in tables if t["existence"] >= 0.05), key=lambda t: -t["existence"])
     counts = cold_table_counts(run)
     diagnostics = {
@@ -401,11 +404,14 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     return clusters
 
 
-def _cluster_legs(samples, rows) -> list[dict]:
+def _cluster_legs(samples, rows, turns=None) -> list[dict]:
     """Per corner: the fraction of a cluster's sampled tables ``rows [n, (n, c, k)]``
-    with a leg there, and the legs' mean pose."""
+    with a leg there, and the legs' mean pose; a table whose heading the cluster reads
+    ``turns [n]`` quarter turns further has its corners relabelled to match."""
     n, chain, k = rows.T
     parent, corner = samples.leg_parent[n, chain], samples.leg_corner[n, chain]  # [T, M]
+    if turns is not None:
+        corner = (corner - np.asarray(turns)[:, None]) % 4
     mine = samples.leg_active[n, chain] & (parent == k[:, None])
     legs = []
     for c in range(4):
