@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,6 +75,32 @@ def structure_code(tables, legs, walls) -> np.ndarray:
     return code
 
 
+@eqx.filter_jit
+def _structure_log_joints(model: ArenaModel, data, config: SamplerConfig, template, columns):
+    """The arena log-joint of each one-slot board of ``columns`` (table pose and
+    activity, leg pose, activity, parent and corner, wall pose and activity), -inf off
+    the sampler's support. One compiled program for every model of one shape: the
+    cells of a test differ in the values of ``model`` and ``template`` only."""
+    params, sh = model.params, data.shapelets
+
+    def one(t, ta, lp, la, par, cor, wp, wa):
+        board = tbb.Board(t[None], template.table_size, template.table_texture, ta[None], lp[None],
+                          template.leg_width, template.leg_texture, par[None], cor[None], la[None])
+        arena = ArenaBoard(board, wp[None], wa[None])
+        lj = arena_log_joint(model, arena, data)
+        # Over every shapelet, not the grid block the sampler reads: the same links
+        # when the block holds every shapelet within the cut radius.
+        leg_terms = leg_shapelet_log_terms(model, leg_row(board, 0), sh.xy, sh.theta, sh.texture, sh.mask)
+        link = la & jnp.any((jnp.log(params.alpha_S) - leg_terms) < config.link_delta)
+        placed = bb._leg_placed(config, board, leg_row(board, 0), link)
+        table_ok = bb._table_supported(board, link[None], jnp.int32(0))
+        wall_terms = wall_shapelet_log_terms(model, wp, wa, sh.xy, sh.theta, sh.mask)
+        wall_ok = ~wa | jnp.any((jnp.log(params.alpha_S) - wall_terms) < config.link_delta)
+        return jnp.where(placed & table_ok & wall_ok, lj, -jnp.inf)
+
+    return jax.vmap(one)(*columns)
+
+
 class ArenaExact:
     """Importance-sampling estimates of every structure's probability under P_arena^beta."""
 
@@ -99,24 +126,11 @@ class ArenaExact:
         self.half_length = model.wall_length / 2
         self.wall_heading = _Mixture(2 * math.pi, WALL_SIGMA_THETA, 0.1)
 
-        def one(t, ta, lp, la, par, cor, wp, wa):
-            template = tbb.Board.empty(1, 1, params)
-            size = template.table_size if table_size is None else jnp.asarray(table_size, template.table_size.dtype)[None]
-            board = tbb.Board(t[None], size, template.table_texture, ta[None], lp[None],
-                              template.leg_width, template.leg_texture, par[None], cor[None], la[None])
-            arena = ArenaBoard(board, wp[None], wa[None])
-            lj = arena_log_joint(model, arena, data)
-            # Over every shapelet, not the grid block the sampler reads: the same links
-            # when the block holds every shapelet within the cut radius.
-            leg_terms = leg_shapelet_log_terms(model, leg_row(board, 0), sh.xy, sh.theta, sh.texture, sh.mask)
-            link = la & jnp.any((jnp.log(params.alpha_S) - leg_terms) < config.link_delta)
-            placed = bb._leg_placed(config, board, leg_row(board, 0), link)
-            table_ok = bb._table_supported(board, link[None], jnp.int32(0))
-            wall_terms = wall_shapelet_log_terms(model, wp, wa, sh.xy, sh.theta, sh.mask)
-            wall_ok = ~wa | jnp.any((jnp.log(params.alpha_S) - wall_terms) < config.link_delta)
-            return jnp.where(placed & table_ok & wall_ok, lj, -jnp.inf)
-
-        self._log_joints = jax.jit(jax.vmap(one))
+        template = tbb.Board.empty(1, 1, params)
+        if table_size is not None:
+            template = eqx.tree_at(lambda b: b.table_size, template,
+                                   jnp.asarray(table_size, template.table_size.dtype)[None])
+        self._template = template
 
     def _box(self, reach):
         xy = self.sh_xy
@@ -155,7 +169,9 @@ class ArenaExact:
     def _log_f(self, table, table_active, leg, leg_active, parent, corner, wall, wall_active, betas):
         dom = np.asarray(self.problem.data.domain)
         args = [jnp.asarray(a) for a in (table, table_active, leg, leg_active, parent, corner, wall, wall_active)]
-        lj = np.concatenate([np.asarray(self._log_joints(*[a[i:i + 65536] for a in args]))
+        problem = self.problem
+        lj = np.concatenate([np.asarray(_structure_log_joints(problem.model, problem.data, self.config, self._template,
+                                                              tuple(a[i:i + 65536] for a in args)))
                              for i in range(0, table.shape[0], 65536)])
 
         def inside(p):
