@@ -306,13 +306,13 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
     lone = samples.leg_active & ~held  # [N, C, M]
     draws = lone.shape[0] * lone.shape[1]
     rows = np.argwhere(lone)
-    held = samples.leg_active & held
+    held_legs = samples.leg_active & held
 
     def copies(r):  # [L] whether lone leg r[l] lies on a held leg of its draw
         others = samples.leg_pose[r[:, 0], r[:, 1], :, :2]  # [L, M, 2]
         reach = 0.5 * (samples.leg_width[r[:, 0], r[:, 1], r[:, 2]][:, None] + samples.leg_width[r[:, 0], r[:, 1]])
         distance = np.linalg.norm(others - samples.leg_pose[r[:, 0], r[:, 1], r[:, 2], None, :2], axis=-1)
-        return np.any((distance < reach) & held[r[:, 0], r[:, 1]], -1)
+        return np.any((distance < reach) & held_legs[r[:, 0], r[:, 1]], -1)
 
     copy = np.concatenate([copies(rows[i:i + 4096]) for i in range(0, len(rows), 4096)] or [np.zeros(0, bool)])
     rows = rows[~copy]

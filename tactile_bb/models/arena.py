@@ -541,6 +541,16 @@ def leg_links_local(model: ArenaModel, data: ArenaData, leg: LegRow, link_delta:
     return leg.active & jnp.any((report_spreads(model.params, sigma)[2] - terms) < link_delta)
 
 
+def piece_conflicts(model: ArenaModel, board: Board, pose, active, legs_active) -> Int[Array, ""]:
+    """Conflicts of one wall piece with the board's tables and with the legs where
+    ``legs_active [M]`` (O(K + M))."""
+    tables = jax.vmap(lambda p, z, a: table_wall_conflicts(model, p, z, a, pose[None], active[None]))(
+        board.table_pose, board.table_size, board.table_active)
+    legs = jax.vmap(lambda p, z, a: leg_wall_conflicts(model, p, z, a, pose[None], active[None]))(
+        board.leg_pose, board.leg_width, legs_active)
+    return jnp.sum(tables) + jnp.sum(legs)
+
+
 def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, cause_sums, w, new_pose, new_active,
                      link_delta: float):
     """Change of the log-joint when wall slot ``w`` becomes ``(new_pose, new_active)``:
@@ -562,11 +572,7 @@ def delta_wall_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, caus
     d_free = (wall_free_log_factor(model, data.free, new_pose, new_active)
               - wall_free_log_factor(model, data.free, old_pose, old_active))
     board = arena.board
-    crossing = lambda pose, active: (
-        jnp.sum(jax.vmap(lambda p, z, a: table_wall_conflicts(model, p, z, a, pose[None], active[None]))(
-            board.table_pose, board.table_size, board.table_active))
-        + jnp.sum(jax.vmap(lambda p, w, a: leg_wall_conflicts(model, p, w, a, pose[None], active[None]))(
-            board.leg_pose, board.leg_width, board.leg_active)))
+    crossing = lambda pose, active: piece_conflicts(model, board, pose, active, board.leg_active)
     d_overlap = d_overlap + (crossing(new_pose, new_active) - crossing(old_pose, old_active)) * jnp.log(params.eps_o)
     linked = new_active & jnp.any((report_spreads(params, sigma)[2] - new_terms) < link_delta)
     covered = gap2 <= (2 * model.reach) ** 2
@@ -611,11 +617,7 @@ def delta_swap_local(model: ArenaModel, data: ArenaData, arena: ArenaBoard, caus
     own = (leg_wall_conflicts(model, new_leg.pose, new_leg.width, new_leg.active, *new_walls)
            - leg_wall_conflicts(model, old_leg.pose, old_leg.width, old_leg.active, arena.wall_pose, arena.wall_active))
     others = board.leg_active & (jnp.arange(board.max_legs) != j)
-    crossing = lambda pose, active: (
-        jnp.sum(jax.vmap(lambda p, z, a: table_wall_conflicts(model, p, z, a, pose[None], active[None]))(
-            board.table_pose, board.table_size, board.table_active))
-        + jnp.sum(jax.vmap(lambda p, z, a: leg_wall_conflicts(model, p, z, a, pose[None], active[None]))(
-            board.leg_pose, board.leg_width, others)))
+    crossing = lambda pose, active: piece_conflicts(model, board, pose, active, others)
     conflicts = pairs + own + crossing(new_pose, new_active) - crossing(old_pose, old_active)
     linked = new_active & jnp.any((report_spreads(params, sigma)[2] - new_wall_terms) < link_delta)
     covered = gap2 <= (2 * model.reach) ** 2

@@ -75,20 +75,18 @@ class Arena:
             raise ValueError(f"chair_size must be [width, breadth], finite and > 0, got {self.chair_size!r}")
         if not (_is_number(self.chair_leg_width) and math.isfinite(self.chair_leg_width) and self.chair_leg_width > 0):
             raise ValueError(f"chair_leg_width must be a finite number > 0, got {self.chair_leg_width!r}")
-        if self.table_sizes is not None:
-            if len(self.table_sizes) != len(self.tables):
-                raise ValueError(f"table_sizes must give one size per table ({len(self.tables)}), "
-                                 f"got {len(self.table_sizes)}")
-            for i, size in enumerate(self.table_sizes):
-                if len(size) != 2 or not all(_is_number(v) and math.isfinite(v) and v > 0 for v in size):
-                    raise ValueError(f"tables[{i}].size must be [width, breadth], finite and > 0, got {size!r}")
-        if self.table_leg_widths is not None:
-            if len(self.table_leg_widths) != len(self.tables):
-                raise ValueError(f"table_leg_widths must give one leg width per table ({len(self.tables)}), "
-                                 f"got {len(self.table_leg_widths)}")
-            for i, w in enumerate(self.table_leg_widths):
-                if not (_is_number(w) and math.isfinite(w) and w > 0):
-                    raise ValueError(f"tables[{i}].leg_width must be a finite number > 0, got {w!r}")
+        positive = lambda v: _is_number(v) and math.isfinite(v) and v > 0
+        for name, field_name, ok, want in (
+                ("table_sizes", "size", lambda z: len(z) == 2 and all(map(positive, z)), "[width, breadth], finite and > 0"),
+                ("table_leg_widths", "leg_width", positive, "a finite number > 0")):
+            values = getattr(self, name)
+            if values is None:
+                continue
+            if len(values) != len(self.tables):
+                raise ValueError(f"{name} must give one value per table ({len(self.tables)}), got {len(values)}")
+            for i, value in enumerate(values):
+                if not ok(value):
+                    raise ValueError(f"tables[{i}].{field_name} must be {want}, got {value!r}")
         for i, w in enumerate(self.walls):
             if len(w) != 4 or not all(_is_number(v) and math.isfinite(v) for v in w):
                 raise ValueError(f"walls[{i}] must be finite [x1, y1, x2, y2], got {w!r}")
