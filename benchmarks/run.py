@@ -479,6 +479,111 @@ def bench_explore(quick):
     return rows
 
 
+def _compiled(fn, *args):
+    """``fn`` compiled for ``args``, and the bytes XLA's own analysis gives its program:
+    arguments, outputs and temporaries, less what outputs alias (the memory one call
+    holds on the device)."""
+    compiled = jax.jit(fn).lower(*args).compile()
+    memory = compiled.memory_analysis()
+    size = (float("nan") if memory is None else memory.argument_size_in_bytes + memory.output_size_in_bytes
+            + memory.temp_size_in_bytes - memory.alias_size_in_bytes)
+    return compiled, size
+
+
+SCALING_CHAINS = {"cpu": (1, 16, 256, 4096, 16384), "accelerator": (1, 16, 256, 4096, 65536)}
+SCALING_POSES = (1, 10, 100, 400, 1000, 4000)
+
+
+def bench_scaling(quick):
+    """Cost curves: seconds against the work, and the compiled program's memory.
+
+    ``scaling_chains_*``: one blackboard step (the default move mixture at beta = 1, the
+    sampler benchmark's scene) against the number of chains; ``scaling_poses_*``: the
+    per-pose map's inference (the map's schedule and 4 chains, batches split over the
+    devices as the command line does) against the number of poses, the paper arena's
+    400 queues repeated; the fused map's cost against the number of shapelets is
+    ``fused_move_cost`` (``--only fused_moves``). Compilation excluded."""
+    from tactile_bb.inference.sampler import anneal_many_jit
+    from tactile_bb.mapping import MappingSettings
+    from tactile_bb.mapping.per_pose import _queues_and_domains, model_params, simulate_shapelets
+    from tactile_bb.sim.arena import paper_arena, pose_grid
+    from tactile_bb.sim.contacts import noise_preset
+
+    problem, board = sampler_problem()
+    config = SamplerConfig()
+    kind = "cpu" if jax.devices()[0].platform == "cpu" else "accelerator"
+    steps = 50 if quick else 200
+    for n in SCALING_CHAINS[kind][: 3 if quick else None]:
+        run, size = _compiled(lambda k, p, b, n=n: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint,
+                              jax.random.key(0), problem, board)
+        seconds = timed(run, jax.random.key(0), problem, board, repeats=1 if n >= 4096 else 3, min_time=0.0)
+        yield ("scaling_chains_step_s", n, seconds / steps, "s/step")
+        yield ("scaling_chains_bytes", n, size, "bytes")
+
+    arena, settings = paper_arena(), MappingSettings()
+    params = model_params(arena)
+    poses = pose_grid(arena, *settings.grid)
+    xy, theta, mask, *_ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    queues, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0)
+    empty = tbb.Board.empty(settings.max_tables, settings.max_legs, params)
+    schedule, sampler = settings.schedule(), settings.sampler_config()
+    for count in SCALING_POSES[: 3 if quick else None]:
+        index = np.arange(count) % poses.shape[0]
+        batch = (jax.random.split(jax.random.key(1), count), jax.tree.map(lambda x: x[index], queues), domains[index])
+        batch = shard_batch(batch, count)
+        run, size = _compiled(lambda k, sh, d: anneal_many_jit(k, params, sh, d, empty, schedule, settings.num_chains,
+                                                               sampler).states.log_joint, *batch)
+        yield ("scaling_poses_s", count, timed(run, *batch, repeats=1 if count >= 1000 else 3, min_time=0.0), "s")
+        yield ("scaling_poses_bytes", count, size, "bytes")
+
+
+def plot_scaling(rows, device) -> Path | None:
+    """``benchmarks/scaling_<device>.png``: the cost curves of one device's rows (log-log),
+    or None where it has none."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # (time row, its memory row, x label, y label)
+    series = (("scaling_chains_step_s", "scaling_chains_bytes", "chains", "seconds per step"),
+              ("scaling_poses_s", "scaling_poses_bytes", "poses", "seconds"),
+              ("fused_move_cost", None, "shapelets (fused map)", "seconds per chain-move"))
+    by = {name: sorted((r["batch"], r["value"]) for r in rows if r["device"] == device and r["name"] == name)
+          for group in series for name in group[:2] if name}
+    if not by["scaling_chains_step_s"] and not by["scaling_poses_s"]:
+        return None
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for ax, (name, memory_name, xlabel, ylabel) in zip(axes, series):
+        points = by[name]
+        if points:
+            x, y = np.array(points).T
+            ax.loglog(x, y, "o-", label=ylabel)
+            if name == "scaling_chains_step_s":  # per-chain cost falls while the device fills
+                ax.loglog(x, y / x, "s--", label="seconds per chain-step")
+            elif y.max() < 10 * y.min():  # a flat curve drawn flat: at least a decade of axis
+                ax.set_ylim(y.min() / 3, y.max() * 3)
+        memory = [(b, v) for b, v in by.get(memory_name, []) if math.isfinite(v)]
+        if memory:
+            mx, my = np.array(memory).T
+            twin = ax.twinx()
+            twin.loglog(mx, my / 2**20, "^:", color="tab:red")
+            twin.set_ylabel("program memory (MiB)", color="tab:red")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        if points:
+            ax.legend(fontsize=7, loc="upper left")
+        else:
+            ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes)
+    fig.suptitle(device)
+    fig.tight_layout()
+    slug = "".join(c if c.isalnum() else "_" for c in device.lower()).strip("_")
+    path = HERE / f"scaling_{slug}.png"
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
+    plt.close(fig)
+    return path
+
+
 def physics_inputs(batch, steps):
     """A post pressed across the whisker at a per-run depth: every run in contact."""
     from tactile_bb.sim.physics import planar_quat
@@ -533,6 +638,7 @@ BENCHES = {
     "fused_moves": bench_fused_moves,
     "physics": bench_physics,
     "explore": bench_explore,
+    "scaling": bench_scaling,
 }
 
 
@@ -608,6 +714,9 @@ def write_results(new_rows, device):
                           f"(1 000 / 100: {moves[1] / moves[0]:.2f}x)")
         if ratios:
             lines += ["", "Ratios (same run, same device):", ""] + [f"- {x}" for x in ratios]
+        plot = plot_scaling(rows, dev)
+        if plot is not None:
+            lines += ["", f"Cost curves (`--only scaling`, and `fused_move_cost`): ![cost curves]({plot.name})"]
         lines.append("")
     notes = HERE / "NOTES.md"
     if notes.exists():
@@ -628,7 +737,7 @@ def main(argv=None):
     date = datetime.date.today().isoformat()
     vers = versions()
     rows = []
-    for name in args.only or [b for b in BENCHES if b != "moves"]:  # the per-move rows on request
+    for name in args.only or [b for b in BENCHES if b not in ("moves", "scaling")]:  # these on request
         run_bench = (BENCHES[name](args.quick, args.chains) if name in ("sampler", "moves", "mixing")
                      else BENCHES[name](args.quick))
         for bench, batch, value, unit in run_bench:

@@ -29,6 +29,20 @@ class Stopped(Exception):
     pass
 
 
+def _stopped_after(fn, calls: int):
+    """``fn``, raising ``Stopped`` at call ``calls + 1``, as a kill would after ``calls``
+    pieces of work were saved."""
+    done = []
+
+    def stopping(*args, **kwargs):
+        if len(done) == calls:
+            raise Stopped
+        done.append(1)
+        return fn(*args, **kwargs)
+
+    return stopping
+
+
 def _scores(result):
     """The map and its scores as strict JSON text (NaN, for a score with no match, as null)."""
     metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
@@ -37,16 +51,8 @@ def _scores(result):
 
 def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypatch):
     whole = run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "whole")
-    rounds = []
     sample = fused_mapping._sample
-
-    def stop_in_the_third_round(*args, **kwargs):
-        if len(rounds) == 2:
-            raise Stopped  # as a kill would, after two rounds were saved
-        rounds.append(1)
-        return sample(*args, **kwargs)
-
-    monkeypatch.setattr(fused_mapping, "_sample", stop_in_the_third_round)
+    monkeypatch.setattr(fused_mapping, "_sample", _stopped_after(sample, 2))  # in the third round
     with pytest.raises(Stopped):
         run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "cut")
     assert json.loads((tmp_path / "cut" / "fused.json").read_text())["progress"] == 2
@@ -170,3 +176,35 @@ def _without_times(record: dict) -> dict:
     """A result file without its timings (the only fields a resumed run may change)."""
     return {k: _without_times(v) if isinstance(v, dict) and k == "per_pose" else v
             for k, v in record.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
+
+
+def test_a_tempering_run_cut_between_checkpoints_resumes_bit_identically(tmp_path, monkeypatch):
+    import jax
+
+    import tactile_bb as tbb
+    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    from tactile_bb.inference import sampler
+    from tactile_bb.models.synthetic import random_scene
+
+    board, shapelets = random_scene(np.random.default_rng(3), num_tables=1, num_orphans=1, max_tables=4, max_legs=16)
+    problem = Problem.around(tbb.ModelParams.paper(), shapelets)
+    run = lambda key=jax.random.key(5), **kw: parallel_tempering(key, problem, board, geometric_ladder(3, 0.3), 2, 90,
+                                                                 swap_every=5, checkpoint_every=30, **kw)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    whole = run(checkpoint=tmp_path / "whole")
+    assert same(whole, run()), "checkpointing changed the run"
+    segment = sampler._tempered_segment
+    monkeypatch.setattr(sampler, "_tempered_segment", _stopped_after(segment, 2))  # in the third segment
+    with pytest.raises(Stopped):
+        run(checkpoint=tmp_path / "cut")
+    monkeypatch.setattr(sampler, "_tempered_segment", segment)
+    assert json.loads((tmp_path / "cut" / "tempering.json").read_text())["progress"] == 60
+    assert same(run(checkpoint=tmp_path / "cut", resume=True), whole)
+    with pytest.raises(CheckpointError, match="belongs to another run"):
+        run(jax.random.key(6), checkpoint=tmp_path / "cut", resume=True)
+    arrays = tmp_path / "cut" / "tempering.90.eqx"
+    arrays.write_bytes(arrays.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="corrupt or partial"):
+        run(checkpoint=tmp_path / "cut", resume=True)
+    with pytest.raises(ValueError, match="resume needs a checkpoint"):
+        run(resume=True)

@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
 from tactile_bb.inference.diagnostics import acceptance_rates
-from tactile_bb.inference.tempering import TemperedTrace, run_tempered
+from tactile_bb.inference.tempering import TemperedTrace, tempered_carry, tempered_steps
 from tactile_bb.models import Board, canonical_board, validate_board, validate_shapelets
 from tactile_bb.parallel import pad_batch, shard_batch
 
@@ -269,27 +269,86 @@ def anneal(key: PRNGKeyArray, problem: bb.Problem, board: Board, schedule: Float
                        (result.log_joint_trace[:num_steps], result.num_tables_trace[:num_steps]))
 
 
-def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
-    TRACE_COUNTS["tempered"] += 1
-    R = ladder.shape[0]
-    states = init_states(problem, board, (R, num_chains), config)
-
-    def step(k, states, betas):
-        return blackboard_step(k, states, problem, betas, config, chain_axes=2)
-
-    # Refresh inside the step schedule via a counter carried in a closure-free way.
-    def step_with_maintenance(k, states_t, betas):
+def _tempered_step(problem, config):
+    """The tempered run's step over ``(states [R, C], t)`` with the cache refresh on its
+    schedule, and its untempered log-density."""
+    def step(k, states_t, betas):
         states, t = states_t
-        states, info = step(k, states, betas)
+        states, info = blackboard_step(k, states, problem, betas, config, chain_axes=2)
         return (_maintain(t, states, problem, config, 2), t + 1), info
 
-    final, labels, infos, trace = run_tempered(
-        key, step_with_maintenance, lambda st: st[0].log_joint, (states, jnp.int32(0)), ladder, num_steps, swap_every
-    )
-    states = jax.vmap(jax.vmap(lambda s: bb.refresh(problem, s)))(final[0])
-    stats = _accumulate(_empty_stats(), infos)
-    num_tables = jnp.zeros((num_steps, 0), jnp.int32)  # not recorded for tempered runs
-    return RunResult(states, trace.log_target, num_tables, stats, trace, labels)
+    return step, lambda st: st[0].log_joint
+
+
+def _tempered_result(problem, carry, infos, energies) -> RunResult:
+    (states, _), labels, accepts, attempts = carry
+    # A final refresh makes the reported log-joints exact.
+    states = jax.vmap(jax.vmap(lambda s: bb.refresh(problem, s)))(states)
+    num_tables = jnp.zeros((energies.shape[0], 0), jnp.int32)  # not recorded for tempered runs
+    trace = TemperedTrace(energies, accepts, attempts, None)
+    return RunResult(states, energies, num_tables, _accumulate(_empty_stats(), infos), trace, labels)
+
+
+def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
+    TRACE_COUNTS["tempered"] += 1
+    states = init_states(problem, board, (ladder.shape[0], num_chains), config)
+    step, log_target = _tempered_step(problem, config)
+    carry, (infos, energies, _) = tempered_steps(tempered_carry((states, jnp.int32(0)), ladder, num_chains),
+                                                 jax.random.split(key, num_steps), jnp.int32(0), step, log_target,
+                                                 ladder, swap_every)
+    return _tempered_result(problem, carry, infos, energies)
+
+
+@eqx.filter_jit
+def _tempered_start(problem, board, ladder, num_chains: int, config):
+    states = init_states(problem, board, (ladder.shape[0], num_chains), config)
+    return tempered_carry((states, jnp.int32(0)), ladder, num_chains)
+
+
+def _segment_steps(carry, keys, first_step, problem, ladder, swap_every: int, config):
+    """``len(keys)`` steps of a tempered run from ``carry``."""
+    step, log_target = _tempered_step(problem, config)
+    carry, (infos, energies, _) = tempered_steps(carry, keys, first_step, step, log_target, ladder, swap_every)
+    return carry, infos, energies
+
+
+_tempered_segment = eqx.filter_jit(_segment_steps)  # one compiled program for every segment of a length
+
+
+_tempered_result_jit = eqx.filter_jit(_tempered_result)
+_place_records = jax.jit(lambda full, part, at: jax.lax.dynamic_update_slice_in_dim(full, part, at, 0))
+
+
+def _checkpointed_tempering(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config,
+                            folder, every: int, resume: bool) -> RunResult:
+    """``_tempered`` in segments of ``every`` steps, the full state (chains, rung
+    labels, swap counts and every step's record so far) saved to ``folder`` after each;
+    with ``resume`` it goes on from the checkpoint there, bit for bit."""
+    from tactile_bb.checkpoint import Checkpoint, digest_of
+
+    keys = jax.random.split(key, num_steps)
+    key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    digest = digest_of("parallel tempering", key_data, jax.tree.leaves(problem), jax.tree.leaves(board),
+                       np.asarray(ladder), [str(jax.tree.structure(problem)), str(jax.tree.structure(board)),
+                                            repr(config)], int(num_chains), int(num_steps), int(swap_every), int(every))
+    saved = Checkpoint(folder, "tempering", digest)
+    carry = _tempered_start(problem, board, ladder, num_chains, config)
+    # Every step's record preallocated: the checkpoint's shapes do not depend on its progress.
+    _, infos, energies = eqx.filter_eval_shape(_segment_steps, carry, keys[:1], jnp.int32(0), problem, ladder,
+                                               swap_every, config)
+    records = jax.tree.map(lambda x: jnp.zeros((num_steps,) + x.shape[1:], x.dtype), (infos, energies))
+    done = 0
+    loaded = saved.load((carry, records)) if resume else None
+    if loaded is not None:
+        (carry, records), done = loaded
+    while done < num_steps:
+        n = min(every, num_steps - done)
+        carry, infos, energies = _tempered_segment(carry, keys[done:done + n], jnp.int32(done), problem, ladder,
+                                                   swap_every, config)
+        records = jax.tree.map(lambda full, part: _place_records(full, part, done), records, (infos, energies))
+        done += n
+        saved.save((carry, records), done)
+    return _tempered_result_jit(problem, carry, *records)
 
 
 tempered_jit = eqx.filter_jit(_tempered)
@@ -323,14 +382,27 @@ def anneal_many(keys: Key[Array, " B"], params, shapelets, domains: Float[Array,
 
 def parallel_tempering(key: PRNGKeyArray, problem: bb.Problem, board: Board, ladder: Float[Array, " R"],
                        num_chains: int, num_steps: int, swap_every: int = 10,
-                       config: bb.SamplerConfig = bb.SamplerConfig()) -> RunResult:
+                       config: bb.SamplerConfig = bb.SamplerConfig(), checkpoint=None, checkpoint_every: int = 1000,
+                       resume: bool = False) -> RunResult:
     """Replica exchange over ``ladder`` (inverse temperatures, first = 1) with
     ``num_chains`` independent ladders; neighbours swap every ``swap_every`` steps,
-    even and odd pairs alternating. ``log_joint_trace`` is ``[T, R, C]`` in rung order."""
+    even and odd pairs alternating. ``log_joint_trace`` is ``[T, R, C]`` in rung order.
+
+    With a ``checkpoint`` folder the run's full state is saved there every
+    ``checkpoint_every`` steps (``tactile_bb.checkpoint``); with ``resume`` a run of
+    the same arguments goes on from it and ends with the uninterrupted run's result,
+    bit for bit. A checkpoint of other arguments, or a corrupt one, is refused with a
+    ``CheckpointError`` naming it; without ``resume`` a run starts afresh and replaces it."""
     _check(problem, board, num_chains)
     ladder = _check_schedule(ladder, "ladder")
     if not bool(np.all(np.asarray(ladder) <= 1)):
         raise ValueError("ladder must be a 1-D array of inverse temperatures in (0, 1]")
-    if int(swap_every) < 1:
-        raise ValueError(f"swap_every must be >= 1, got {swap_every}")
-    return tempered_jit(key, problem, board, ladder, int(num_chains), int(num_steps), int(swap_every), config)
+    for name, value in (("num_steps", num_steps), ("swap_every", swap_every), ("checkpoint_every", checkpoint_every)):
+        if isinstance(value, bool) or int(value) != value or int(value) < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if checkpoint is None:
+        if resume:
+            raise ValueError("resume needs a checkpoint folder")
+        return tempered_jit(key, problem, board, ladder, int(num_chains), int(num_steps), int(swap_every), config)
+    return _checkpointed_tempering(key, problem, board, ladder, int(num_chains), int(num_steps), int(swap_every),
+                                   config, checkpoint, int(checkpoint_every), bool(resume))

@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
 
 def paper_schedule(steps_per_level: int, t_start: float = 7.5, t_step: float = 0.5, t_end: float = 1.0,
@@ -88,26 +88,22 @@ class TemperedTrace(eqx.Module):
     recorded: object = None  # record(states) per step, in rung order, when asked for
 
 
-def run_tempered(
-    key: PRNGKeyArray,
-    step: Callable,
-    log_target: Callable,
-    states,
-    ladder: Float[Array, " R"],
-    num_steps: int,
-    swap_every: int = 1,
-    record: Callable | None = None,
-):
-    """Generic parallel tempering driver (call inside ``jit``).
-
-    ``step(key, states, betas) -> (states, info)`` advances every state ``[R, C, ...]``
-    at its own inverse temperature ``betas [R, C]``; ``log_target(states) -> [R, C]``
-    gives the untempered log-density; ``record(states)`` (leaves ``[R, C, ...]``), if
-    given, is traced per step in rung order. Returns ``(states, state_of_rung, infos, trace)``
-    with ``infos`` stacked over steps.
-    """
-    R, C = ladder.shape[0], log_target(states).shape[1]
+def tempered_carry(states, ladder: Float[Array, " R"], num_chains: int):
+    """The driver's carry at the start of a run: ``(states, state_of_rung, accepts,
+    attempts)``, every state at its own rung and no swap tried yet."""
+    R, C = ladder.shape[0], num_chains
     state_of_rung = jnp.broadcast_to(jnp.arange(R)[:, None], (R, C)).astype(jnp.int32)
+    zeros = jnp.zeros(max(R - 1, 0))
+    return states, state_of_rung, zeros, zeros
+
+
+def tempered_steps(carry, keys: Key[Array, " T"], first_step, step: Callable, log_target: Callable,
+                   ladder: Float[Array, " R"], swap_every: int = 1, record: Callable | None = None):
+    """Advance a ``tempered_carry`` by one step per key, the steps numbered from
+    ``first_step`` (traced: segments of a run share one compiled body, and a run cut
+    into segments takes the same swaps as one that is not). Returns ``(carry,
+    (infos, energies, recorded))`` stacked over the steps."""
+    R, C = ladder.shape[0], carry[1].shape[1]
 
     def body(carry, inputs):
         states, labels, accepts, attempts = carry
@@ -125,9 +121,30 @@ def run_tempered(
         recorded = None if record is None else jax.tree.map(in_rung_order, record(states))
         return (states, labels, accepts, attempts), (info, energy, recorded)
 
-    zeros = jnp.zeros(max(R - 1, 0))
+    steps = first_step + jnp.arange(keys.shape[0], dtype=jnp.int32)
+    return jax.lax.scan(body, carry, (steps, keys))
+
+
+def run_tempered(
+    key: PRNGKeyArray,
+    step: Callable,
+    log_target: Callable,
+    states,
+    ladder: Float[Array, " R"],
+    num_steps: int,
+    swap_every: int = 1,
+    record: Callable | None = None,
+):
+    """Generic parallel tempering driver (call inside ``jit``).
+
+    ``step(key, states, betas) -> (states, info)`` advances every state ``[R, C, ...]``
+    at its own inverse temperature ``betas [R, C]``; ``log_target(states) -> [R, C]``
+    gives the untempered log-density; ``record(states)`` (leaves ``[R, C, ...]``), if
+    given, is traced per step in rung order. Returns ``(states, state_of_rung, infos, trace)``
+    with ``infos`` stacked over steps. Step ``t`` uses ``jax.random.split(key, num_steps)[t]``.
+    """
     keys = jax.random.split(key, num_steps)
-    (states, labels, accepts, attempts), (infos, energies, recorded) = jax.lax.scan(
-        body, (states, state_of_rung, zeros, zeros), (jnp.arange(num_steps), keys)
-    )
+    (states, labels, accepts, attempts), (infos, energies, recorded) = tempered_steps(
+        tempered_carry(states, ladder, log_target(states).shape[1]), keys, jnp.int32(0), step, log_target, ladder,
+        swap_every, record)
     return states, labels, infos, TemperedTrace(energies, accepts, attempts, recorded)
