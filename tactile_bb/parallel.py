@@ -70,3 +70,18 @@ def shard_batch(tree, batch_size: int | None = None):
         return tree
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
+
+
+def split_axis(tree, axis: int, size: int):
+    """Inside ``jit``: have XLA split every leaf of ``tree`` along ``axis`` (of length
+    ``size``) over all local devices, each device computing its share. Leaves the
+    tree as it is on one device, when ``size`` does not divide over the devices, and
+    for leaves with no such axis."""
+    devices = jax.local_devices()
+    if len(devices) == 1 or size % len(devices):
+        return tree
+    sharding = NamedSharding(jax.sharding.Mesh(np.array(devices), ("batch",)),
+                             PartitionSpec(*([None] * axis + ["batch"])))
+    place = lambda x: (jax.lax.with_sharding_constraint(x, sharding)
+                       if getattr(x, "ndim", 0) > axis and x.shape[axis] == size else x)
+    return jax.tree.map(place, tree)

@@ -1,6 +1,7 @@
-"""Spreading batches over CPU cores: importing starts no JAX backend, and a batch
-split over one, two or four CPU devices gives the same numbers (pytest-timeout, not a
-fixed subprocess timeout, bounds each test: load must not fail it)."""
+"""Spreading batches over CPU cores: importing starts no JAX backend, and a batch (and
+a tempering run's ladders) split over one, two or four CPU devices gives the same
+numbers (pytest-timeout, not a fixed subprocess timeout, bounds each test: load must
+not fail it)."""
 
 import json
 import subprocess
@@ -47,8 +48,18 @@ _MAP_ON_DEVICES = """
     shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in scenes])
     log_joint = tbb.evaluate_log_joint(tbb.ModelParams.paper(), boards, shapelets)
     metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
+    # Tempering with its ladders split over the devices, swaps included: every array of the result.
+    import hashlib
+    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    board, sh = scenes[0]
+    run = parallel_tempering(jax.random.key(5), Problem.around(tbb.ModelParams.paper(), sh), board,
+                             geometric_ladder(3, 0.3), 4, 100, swap_every=5)
+    split = len(run.states.log_joint.sharding.device_set)
+    tempering = [hashlib.sha256(np.asarray(x).tobytes()).hexdigest() for x in jax.tree.leaves(run)]
     print(json.dumps(dict(devices=len(jax.devices()), tables=result.tables.tolist(), raw=result.raw_tables.tolist(),
-                          active=result.tables_active.tolist(), metrics=metrics, log_joint=np.asarray(log_joint).tolist())))
+                          active=result.tables_active.tolist(), metrics=metrics, log_joint=np.asarray(log_joint).tolist(),
+                          tempering=tempering, tempering_devices=split,
+                          swaps=float(np.sum(np.asarray(run.tempered.swap_accepts))))))
 """
 
 
@@ -75,5 +86,7 @@ def one_device():
 @pytest.mark.parametrize("count", [2, pytest.param(4, marks=pytest.mark.slow)])
 def test_results_on_more_cpu_devices_are_bit_identical_to_one(one_device, count):
     run = _map_on(count)
-    for key in ("tables", "raw", "active", "metrics", "log_joint"):
+    assert run["tempering_devices"] == count and one_device["tempering_devices"] == 1
+    assert one_device["swaps"] > 0, "the tempering run should swap rungs"
+    for key in ("tables", "raw", "active", "metrics", "log_joint", "tempering"):
         assert run[key] == one_device[key], (count, key)

@@ -24,7 +24,7 @@ from tactile_bb.inference import moves
 from tactile_bb.inference.diagnostics import acceptance_rates
 from tactile_bb.inference.tempering import TemperedTrace, tempered_carry, tempered_steps
 from tactile_bb.models import Board, canonical_board, validate_board, validate_shapelets
-from tactile_bb.parallel import pad_batch, shard_batch
+from tactile_bb.parallel import pad_batch, shard_batch, split_axis
 
 
 class MoveStats(eqx.Module):
@@ -280,6 +280,12 @@ def _tempered_step(problem, config):
     return step, lambda st: st[0].log_joint
 
 
+def _tempered_states(problem, board, ladder, num_chains: int, config):
+    """The chains ``[R, C]`` at ``board``, the ladders split over the devices: swaps stay
+    within a ladder, so each device runs its ladders with no collective."""
+    return split_axis(init_states(problem, board, (ladder.shape[0], num_chains), config), 1, num_chains)
+
+
 def _tempered_result(problem, carry, infos, energies) -> RunResult:
     (states, _), labels, accepts, attempts = carry
     # A final refresh makes the reported log-joints exact.
@@ -291,7 +297,7 @@ def _tempered_result(problem, carry, infos, energies) -> RunResult:
 
 def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
     TRACE_COUNTS["tempered"] += 1
-    states = init_states(problem, board, (ladder.shape[0], num_chains), config)
+    states = _tempered_states(problem, board, ladder, num_chains, config)
     step, log_target = _tempered_step(problem, config)
     carry, (infos, energies, _) = tempered_steps(tempered_carry((states, jnp.int32(0)), ladder, num_chains),
                                                  jax.random.split(key, num_steps), jnp.int32(0), step, log_target,
@@ -301,13 +307,15 @@ def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap
 
 @eqx.filter_jit
 def _tempered_start(problem, board, ladder, num_chains: int, config):
-    states = init_states(problem, board, (ladder.shape[0], num_chains), config)
+    states = _tempered_states(problem, board, ladder, num_chains, config)
     return tempered_carry((states, jnp.int32(0)), ladder, num_chains)
 
 
 def _segment_steps(carry, keys, first_step, problem, ladder, swap_every: int, config):
-    """``len(keys)`` steps of a tempered run from ``carry``."""
+    """``len(keys)`` steps of a tempered run from ``carry`` (a resumed carry comes
+    from the host: its ladders are split over the devices again)."""
     step, log_target = _tempered_step(problem, config)
+    carry = split_axis(carry, 1, carry[1].shape[1])
     carry, (infos, energies, _) = tempered_steps(carry, keys, first_step, step, log_target, ladder, swap_every)
     return carry, infos, energies
 
