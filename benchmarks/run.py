@@ -207,6 +207,21 @@ def bench_mixing(quick, chains=None):
     return rows
 
 
+def paper_map_batch(settings):
+    """The per-pose map's inputs on the paper arena (realistic noise, seed 0), as
+    ``run_mapping`` builds them: ``(arena, params, poses, queues, domains, empty board)``."""
+    from tactile_bb.mapping.per_pose import _queues_and_domains, model_params, simulate_shapelets
+    from tactile_bb.sim.arena import paper_arena, pose_grid
+    from tactile_bb.sim.contacts import noise_preset
+
+    arena = paper_arena()
+    params = model_params(arena)
+    poses = pose_grid(arena, *settings.grid)
+    xy, theta, mask, *_ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
+    queues, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0)
+    return arena, params, poses, queues, domains, tbb.Board.empty(settings.max_tables, settings.max_legs, params)
+
+
 def bench_time_to_map(quick):
     """Wall time until 95 % of the 400 per-pose problems of the paper arena's map have a
     running MAP (best log-joint over the problem's chains so far) within 0.5 nats of
@@ -215,22 +230,11 @@ def bench_time_to_map(quick):
     continued at beta = 1 to ten times its length: the first step where 95 % are there,
     times that run's wall time per step (one scan: every step costs the same);
     compilation excluded. Also the fraction there at the end of the map's own schedule."""
-    from tactile_bb.inference import domain_around
     from tactile_bb.inference.sampler import anneal_many_jit
-    from tactile_bb.mapping.per_pose import MappingSettings, simulate_shapelets
-    from tactile_bb.models import Board, Shapelets
-    from tactile_bb.sim.arena import paper_arena, pose_grid
-    from tactile_bb.sim.contacts import noise_preset
+    from tactile_bb.mapping.per_pose import MappingSettings
 
-    arena, settings = paper_arena(), (MappingSettings.fast() if quick else MappingSettings())
-    params = tbb.ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
-                                   leg_width=arena.leg_width)
-    poses = pose_grid(arena, *settings.grid)
-    xy, theta, mask, _, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
-    dtype = jnp.zeros(()).dtype
-    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
-    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
-    empty = Board.empty(settings.max_tables, settings.max_legs, params)
+    settings = MappingSettings.fast() if quick else MappingSettings()
+    arena, params, poses, shapelets, domains, empty = paper_map_batch(settings)
     schedule, config = settings.schedule(), settings.sampler_config()
 
     # On a GPU also with eight times the chains: the reference then uses the most.
@@ -353,16 +357,12 @@ def bench_compile(quick):
     """Where a first 400-pose map's compile time goes: for each compiled stage of
     ``run_mapping`` (contacts, inference, polish), tracing and lowering to StableHLO,
     then XLA's compile (``jax.stages``), on the map's own inputs."""
-    from tactile_bb.inference import domain_around
     from tactile_bb.inference.sampler import anneal_many_jit
-    from tactile_bb.mapping.per_pose import MappingSettings, _polish_jit, simulate_shapelets
-    from tactile_bb.models import Board, Shapelets
+    from tactile_bb.mapping.per_pose import MappingSettings, _polish_jit
     from tactile_bb.sim.arena import paper_arena, pose_grid
-    from tactile_bb.sim.contacts import Robot, noise_preset, whisker_contacts
+    from tactile_bb.sim.contacts import Robot, whisker_contacts
 
     arena, settings = paper_arena(), (MappingSettings.fast() if quick else MappingSettings())
-    params = tbb.ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
-                                   leg_width=arena.leg_width)
     poses = pose_grid(arena, *settings.grid)
     legs, walls = jnp.asarray(arena.leg_poses()), jnp.asarray(np.asarray(arena.walls, float))
 
@@ -378,11 +378,7 @@ def bench_compile(quick):
     # Contacts first: simulating the shapelets below compiles that stage.
     rows = timed_stage("contacts", lambda: jax.jit(whisker_contacts, static_argnums=0).lower(
         Robot(), jnp.asarray(poses), legs, arena.leg_width, walls))
-    xy, theta, mask, _, _, _ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
-    dtype = jnp.zeros(()).dtype
-    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype), jnp.asarray(mask))
-    domains = jax.vmap(lambda s: domain_around(s, math.hypot(*arena.table_size) + 1.0))(shapelets)
-    empty = Board.empty(settings.max_tables, settings.max_legs, params)
+    _, params, _, shapelets, domains, empty = paper_map_batch(settings)
     keys = jax.random.split(jax.random.key(1), poses.shape[0])
     boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (poses.shape[0],) + x.shape), empty)
     rows += timed_stage("inference", lambda: anneal_many_jit.lower(
@@ -505,9 +501,6 @@ def bench_scaling(quick):
     ``fused_move_cost`` (``--only fused_moves``). Compilation excluded."""
     from tactile_bb.inference.sampler import anneal_many_jit
     from tactile_bb.mapping import MappingSettings
-    from tactile_bb.mapping.per_pose import _queues_and_domains, model_params, simulate_shapelets
-    from tactile_bb.sim.arena import paper_arena, pose_grid
-    from tactile_bb.sim.contacts import noise_preset
 
     problem, board = sampler_problem()
     config = SamplerConfig()
@@ -520,12 +513,8 @@ def bench_scaling(quick):
         yield ("scaling_chains_step_s", n, seconds / steps, "s/step")
         yield ("scaling_chains_bytes", n, size, "bytes")
 
-    arena, settings = paper_arena(), MappingSettings()
-    params = model_params(arena)
-    poses = pose_grid(arena, *settings.grid)
-    xy, theta, mask, *_ = simulate_shapelets(jax.random.key(0), arena, poses, noise_preset("realistic"))
-    queues, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0)
-    empty = tbb.Board.empty(settings.max_tables, settings.max_legs, params)
+    settings = MappingSettings()
+    _, params, poses, queues, domains, empty = paper_map_batch(settings)
     schedule, sampler = settings.schedule(), settings.sampler_config()
     for count in SCALING_POSES[: 3 if quick else None]:
         index = np.arange(count) % poses.shape[0]
@@ -537,9 +526,17 @@ def bench_scaling(quick):
         yield ("scaling_poses_bytes", count, size, "bytes")
 
 
-def plot_scaling(rows, device) -> Path | None:
+SCALING_ROWS = ("scaling_chains_step_s", "scaling_chains_bytes", "scaling_poses_s", "scaling_poses_bytes",
+                "fused_move_cost")
+
+
+def plot_scaling(rows, device, redraw: bool = True) -> Path | None:
     """``benchmarks/scaling_<device>.png``: the cost curves of one device's rows (log-log),
-    or None where it has none."""
+    or None where it has none. Without ``redraw`` the plot already drawn is kept."""
+    slug = "".join(c if c.isalnum() else "_" for c in device.lower()).strip("_")
+    path = HERE / f"scaling_{slug}.png"
+    if not redraw and path.exists():
+        return path
     import matplotlib
 
     matplotlib.use("Agg")
@@ -577,8 +574,6 @@ def plot_scaling(rows, device) -> Path | None:
             ax.text(0.5, 0.5, "not measured", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(device)
     fig.tight_layout()
-    slug = "".join(c if c.isalnum() else "_" for c in device.lower()).strip("_")
-    path = HERE / f"scaling_{slug}.png"
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110), binary=True)
     plt.close(fig)
     return path
@@ -714,7 +709,8 @@ def write_results(new_rows, device):
                           f"(1 000 / 100: {moves[1] / moves[0]:.2f}x)")
         if ratios:
             lines += ["", "Ratios (same run, same device):", ""] + [f"- {x}" for x in ratios]
-        plot = plot_scaling(rows, dev)
+        # Drawn again only when its rows change (the runner writes after every row).
+        plot = plot_scaling(rows, dev, redraw=not new_rows or any(r["name"] in SCALING_ROWS for r in new_rows))
         if plot is not None:
             lines += ["", f"Cost curves (`--only scaling`, and `fused_move_cost`): ![cost curves]({plot.name})"]
         lines.append("")

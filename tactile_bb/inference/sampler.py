@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
+from jaxtyping import Array, Float, Int, Key, PRNGKeyArray
 
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
@@ -280,10 +280,20 @@ def _tempered_step(problem, config):
     return step, lambda st: st[0].log_joint
 
 
-def _tempered_states(problem, board, ladder, num_chains: int, config):
-    """The chains ``[R, C]`` at ``board``, the ladders split over the devices: swaps stay
-    within a ladder, so each device runs its ladders with no collective."""
-    return split_axis(init_states(problem, board, (ladder.shape[0], num_chains), config), 1, num_chains)
+def _start_carry(problem, board, ladder, num_chains: int, config):
+    """The tempering driver's carry: every chain ``[R, C]`` at ``board``, at its own rung."""
+    states = init_states(problem, board, (ladder.shape[0], num_chains), config)
+    return tempered_carry((states, jnp.int32(0)), ladder, num_chains)
+
+
+def _segment_steps(carry, keys, first_step, problem, ladder, swap_every: int, config):
+    """``len(keys)`` steps of a tempered run from ``carry``, the ladders split over the
+    devices (swaps stay within a ladder, so no collective is needed; a carry resumed
+    from the host is split again)."""
+    step, log_target = _tempered_step(problem, config)
+    carry = split_axis(carry, 1, carry[1].shape[1])
+    carry, (infos, energies, _) = tempered_steps(carry, keys, first_step, step, log_target, ladder, swap_every)
+    return carry, infos, energies
 
 
 def _tempered_result(problem, carry, infos, energies) -> RunResult:
@@ -297,34 +307,18 @@ def _tempered_result(problem, carry, infos, energies) -> RunResult:
 
 def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config):
     TRACE_COUNTS["tempered"] += 1
-    states = _tempered_states(problem, board, ladder, num_chains, config)
-    step, log_target = _tempered_step(problem, config)
-    carry, (infos, energies, _) = tempered_steps(tempered_carry((states, jnp.int32(0)), ladder, num_chains),
-                                                 jax.random.split(key, num_steps), jnp.int32(0), step, log_target,
-                                                 ladder, swap_every)
+    carry, infos, energies = _segment_steps(_start_carry(problem, board, ladder, num_chains, config),
+                                            jax.random.split(key, num_steps), jnp.int32(0), problem, ladder,
+                                            swap_every, config)
     return _tempered_result(problem, carry, infos, energies)
 
 
-@eqx.filter_jit
-def _tempered_start(problem, board, ladder, num_chains: int, config):
-    states = _tempered_states(problem, board, ladder, num_chains, config)
-    return tempered_carry((states, jnp.int32(0)), ladder, num_chains)
-
-
-def _segment_steps(carry, keys, first_step, problem, ladder, swap_every: int, config):
-    """``len(keys)`` steps of a tempered run from ``carry`` (a resumed carry comes
-    from the host: its ladders are split over the devices again)."""
-    step, log_target = _tempered_step(problem, config)
-    carry = split_axis(carry, 1, carry[1].shape[1])
-    carry, (infos, energies, _) = tempered_steps(carry, keys, first_step, step, log_target, ladder, swap_every)
-    return carry, infos, energies
-
-
+_tempered_start = eqx.filter_jit(_start_carry)
 _tempered_segment = eqx.filter_jit(_segment_steps)  # one compiled program for every segment of a length
-
-
 _tempered_result_jit = eqx.filter_jit(_tempered_result)
-_place_records = jax.jit(lambda full, part, at: jax.lax.dynamic_update_slice_in_dim(full, part, at, 0))
+# Every leaf of a segment's records written into the run's, at the segment's first step.
+_place_records = jax.jit(lambda full, part, at: jax.tree.map(
+    lambda f, p: jax.lax.dynamic_update_slice_in_dim(f, p, at, 0), full, part))
 
 
 def _checkpointed_tempering(key, problem, board, ladder, num_chains: int, num_steps: int, swap_every: int, config,
@@ -353,7 +347,7 @@ def _checkpointed_tempering(key, problem, board, ladder, num_chains: int, num_st
         n = min(every, num_steps - done)
         carry, infos, energies = _tempered_segment(carry, keys[done:done + n], jnp.int32(done), problem, ladder,
                                                    swap_every, config)
-        records = jax.tree.map(lambda full, part: _place_records(full, part, done), records, (infos, energies))
+        records = _place_records(records, (infos, energies), done)
         done += n
         saved.save((carry, records), done)
     return _tempered_result_jit(problem, carry, *records)

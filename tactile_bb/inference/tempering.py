@@ -103,7 +103,7 @@ def tempered_steps(carry, keys: Key[Array, " T"], first_step, step: Callable, lo
     ``first_step`` (traced: segments of a run share one compiled body, and a run cut
     into segments takes the same swaps as one that is not). Returns ``(carry,
     (infos, energies, recorded))`` stacked over the steps."""
-    R, C = ladder.shape[0], carry[1].shape[1]
+    C = carry[1].shape[1]
 
     def body(carry, inputs):
         states, labels, accepts, attempts = carry
