@@ -398,9 +398,21 @@ def bench_fused_map(quick):
     settings = FusedSettings.fast() if quick else FusedSettings()
     run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(settings, max_rounds=1))
     start = time.perf_counter()
-    rounds = run_fused_mapping(paper_arena(), "realistic", 1, settings).diagnostics["rounds"]
+    result = run_fused_mapping(paper_arena(), "realistic", 1, settings)
     default = time.perf_counter() - start
-    return [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, rounds, "rounds")] + [
+    rows = [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, result.diagnostics["rounds"], "rounds"),
+            ("map_fused_400_poses_f1", 400, result.metrics["f1"], "F1")]
+    if jax.devices()[0].platform != "cpu":
+        # An accelerator waits on each step's latency, not its work: 8x the ladders for
+        # a fifth of the steps per round (a candidate default there; its F1 beside it).
+        wide = dataclasses.replace(settings, num_chains=8 * settings.num_chains, num_samples=50, thin=30)
+        run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(wide, max_rounds=1))
+        start = time.perf_counter()
+        result = run_fused_mapping(paper_arena(), "realistic", 1, wide)
+        rows += [("map_fused_400_poses_wide", 400, time.perf_counter() - start, "s"),
+                 ("map_fused_400_poses_wide_rounds", 400, result.diagnostics["rounds"], "rounds"),
+                 ("map_fused_400_poses_wide_f1", 400, result.metrics["f1"], "F1")]
+    return rows + [
         (name.replace("map_fused_400_poses", "map_fused_400_poses_one_round") if name == "map_fused_400_poses" else name,
          batch, value, unit) for name, batch, value, unit in compile_rows("map_fused_400_poses", "fused", quick)]
 

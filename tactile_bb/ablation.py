@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tactile_bb.distributed import Share
 from tactile_bb.files import write_json
 from tactile_bb.mapping import MappingSettings, run_mapping
 from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
@@ -51,13 +52,14 @@ def _run(arena, noise, seed, settings):
 
 def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"), modes=tuple(MODES),
                  progress: bool = True, sizes=None, num_chairs: int = 0, num_posts: int = 0,
-                 classes=None) -> list[dict]:
+                 classes=None, share: Share = Share()) -> list[dict]:
     """Every mode on the paper arena and ``num_arenas`` random ones at each noise (their
     tables of sizes drawn from ``sizes`` ``[(width, breadth), ...]`` where given, with
     ``num_chairs`` chairs and ``num_posts`` posts); the fused modes but ``told_sizes``
     weigh the rival sizes ``classes`` where given (``FusedSettings.table_sizes``).
     Writes and returns the summary rows. Scores a mode does not define (the per-pose
-    mode's sizes) are left out of its means."""
+    mode's sizes) are left out of its means. The processes of a multi-process job
+    (``share``) split every mode's runs; the first writes the summary."""
     if int(num_arenas) != num_arenas or num_arenas < 0:
         raise ValueError(f"num_arenas must be an integer >= 0, got {num_arenas!r}")
     unknown = [m for m in modes if m not in MODES]
@@ -72,7 +74,7 @@ def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"
             settings = dataclasses.replace(settings, table_sizes=tuple(map(tuple, classes)))
         rows = run_sweep(lambda index: _arena(index, sizes, num_chairs, num_posts), list(noises), arenas, out / mode,
                          settings, progress, run=_run,
-                         columns=("noise", "seed") + SCORES)
+                         columns=("noise", "seed") + SCORES, share=share)
         for noise in noises:
             mine = [r for r in rows if r["noise"] == noise]
             entry = {"mode": mode, "noise": noise, "arenas": len(mine)}
@@ -82,5 +84,6 @@ def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"
                 entry[score] = {"mean": float(defined.mean()) if len(defined) else None,
                                 "std": float(defined.std()) if len(defined) else None, "defined": int(len(defined))}
             summary.append(entry)
-    write_json(out / "ablation.json", summary)
+    if share.index == 0:
+        write_json(out / "ablation.json", summary)
     return summary

@@ -77,6 +77,7 @@ def cmd_map(args) -> int:
 
     if args.resume and args.mode == "paper":
         raise ValueError("--resume continues a fused map's rounds: it needs --mode fused")
+    share = _join_job(args)  # before anything starts JAX
     arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
     sizes = _table_sizes(args.sizes)
     if sizes is not None:
@@ -84,6 +85,9 @@ def cmd_map(args) -> int:
 
         FusedSettings(table_sizes=sizes)  # a bad size is named now, not after the per-pose map
     out = check_output_folder(args.out)
+    if share.count > 1 and (args.mode == "paper" or args.resume):
+        raise ValueError("a map split over processes splits the fused map's ladders: it needs --mode fused, "
+                         "and is not checkpointed (no --resume)")
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
     num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
     sensor = None
@@ -94,6 +98,18 @@ def cmd_map(args) -> int:
         sensor = calibrate(args.seed, PhysicalSensorSettings.fast() if args.fast else PhysicalSensorSettings())
         print(f"radial se {sensor.radial_se_mm:.2f} mm, orientation se {sensor.orientation_se_deg:.1f} deg: "
               f"sigma_r {sensor.sigma_r:.3f} dm, sigma_theta {sensor.sigma_theta:.3f} rad", flush=True)
+    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
+
+    fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
+    fused = None
+    if share.count > 1:
+        # Every process runs its ladders at once (they meet between rounds); then the
+        # first adds the per-pose map and writes the files.
+        print(f"process {share.index} of {share.count}: fused map of {num_poses} poses, "
+              f"{fused_settings.num_chains // share.count} of its {fused_settings.num_chains} ladders", flush=True)
+        fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=share.index == 0, sensor=sensor)
+        if share.index > 0:
+            return 0
     label = f"{noise.name} noise" if sensor is None else "physical sensor"
     print(f"mapping {num_poses} poses ({label}, seed {args.seed}, {args.mode} mode); the first run compiles ...", flush=True)
     result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
@@ -110,15 +126,14 @@ def cmd_map(args) -> int:
         montage(result, out / "map.png")
         print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}")
         return 0
-    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.plotting import fused_map_figure
 
-    fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
-    checkpoint = out / "checkpoint"
-    if args.resume and (checkpoint / "fused.json").exists():
-        print(f"resuming the fused map from {checkpoint}", flush=True)
-    fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
-                              checkpoint=checkpoint, resume=args.resume)
+    if fused is None:
+        checkpoint = out / "checkpoint"
+        if args.resume and (checkpoint / "fused.json").exists():
+            print(f"resuming the fused map from {checkpoint}", flush=True)
+        fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
+                                  checkpoint=checkpoint, resume=args.resume)
     f = fused.metrics
     write_json(out / "map.json", {**fused.to_json(), "per_pose": result.map_tables()})
     write_json(out / "metrics.json", {**f, "per_pose": result.metrics})
@@ -141,6 +156,13 @@ def cmd_map(args) -> int:
     return 0
 
 
+def _join_job(args):
+    """This process's share of a multi-process job (``tactile_bb.distributed``)."""
+    from tactile_bb.distributed import start
+
+    return start(args.coordinator, args.num_processes, args.process_id, detect=args.distributed)
+
+
 def cmd_sweep(args) -> int:
     from tactile_bb.files import check_output_folder
     from tactile_bb.mapping import MappingSettings
@@ -155,6 +177,7 @@ def cmd_sweep(args) -> int:
     if not noises or not seeds:
         raise ValueError("sweep: --noise and --seeds must each name at least one value")
     check_output_folder(args.out)
+    share = _join_job(args)
     settings = MappingSettings.fast() if args.fast else MappingSettings()
     if args.arena == "random":
         from tactile_bb.sim.arena import random_arena
@@ -162,9 +185,10 @@ def cmd_sweep(args) -> int:
         arena = lambda seed: random_arena(seed, args.tables)  # noqa: E731 - one random arena per seed
     else:
         arena = _arena(args.arena)
-    rows = run_sweep(arena, noises, seeds, args.out, settings)
-    plot_sweep(rows, Path(args.out) / "sweep.png")
-    print(f"wrote {Path(args.out) / 'sweep.csv'} and sweep.png ({len(rows)} runs)")
+    rows = run_sweep(arena, noises, seeds, args.out, settings, share=share)
+    if share.index == 0:
+        plot_sweep(rows, Path(args.out) / "sweep.png")
+        print(f"wrote {Path(args.out) / 'sweep.csv'} and sweep.png ({len(rows)} runs)")
     return 0
 
 
@@ -183,8 +207,11 @@ def cmd_ablation(args) -> int:
     out = check_output_folder(args.out)
     sizes = None if args.sizes is None else _table_sizes(args.sizes)
     classes = None if args.classes is None else _table_sizes(args.classes)
+    share = _join_job(args)
     rows = run_ablation(args.arenas, out, noises, modes, sizes=sizes, num_chairs=args.chairs, num_posts=args.posts,
-                        classes=classes)
+                        classes=classes, share=share)
+    if share.index != 0:
+        return 0
     plot_ablation(rows, out / "ablation.png")
     for r in rows:
         f1 = r["f1"]["mean"]
@@ -278,6 +305,15 @@ def cmd_sensing_report(args) -> int:
     return 0
 
 
+def _job_arguments(p) -> None:
+    job = p.add_argument_group("multi-process job (jax.distributed; the processes share --out)")
+    job.add_argument("--coordinator", help="HOST:PORT of process 0 (else $JAX_COORDINATOR_ADDRESS)")
+    job.add_argument("--num-processes", type=int, help="processes in the job (else $JAX_NUM_PROCESSES)")
+    job.add_argument("--process-id", type=int, help="this process's index, from 0 (else $JAX_PROCESS_ID)")
+    job.add_argument("--distributed", action="store_true",
+                     help="read what is not given from the cluster (SLURM, Open MPI, Kubernetes)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tactile-bb", description="Bayesian blackboard mapping from whisker touch",
@@ -303,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the fused map from OUT/checkpoint (saved after every round), bit for bit; "
                         "without it a run starts afresh and replaces the checkpoint")
     p.add_argument("--out", required=True)
+    _job_arguments(p)
     p.set_defaults(fn=cmd_map)
 
     p = sub.add_parser("sweep", help="resumable sweep over noise levels and seeds")
@@ -312,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_seeds, default="0,1,2")
     p.add_argument("--fast", action="store_true")
     p.add_argument("--out", required=True)
+    _job_arguments(p)
     p.set_defaults(fn=cmd_sweep)
 
     p = sub.add_parser("ablation", help="paper vs fused map without walls, free space or the soft side rule (resumable)")
@@ -324,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", default=None,
                    help="the rival sizes the fused modes weigh (as map's --sizes; default: map's default)")
     p.add_argument("--out", required=True)
+    _job_arguments(p)
     p.set_defaults(fn=cmd_ablation)
 
     p = sub.add_parser("explore", help="closed-loop exploration: random, coverage, the paper's entropy and ours, "

@@ -36,7 +36,9 @@ class ModelParams(eqx.Module):
                                           hand as the paper set its free constants: a table
                                           then needs two seen legs (a Gaussian normaliser,
                                           ~16, makes every seen leg grow a table with three
-                                          hallucinated legs; 1 rarely believes two).
+                                          hallucinated legs; 1 rarely believes two). The
+                                          fused map, whose free space stands against
+                                          hallucinated legs, uses 5 (FUSED_ALPHA).
       sigma_r = 0.2, sigma_theta = pi/32  likelihood noise (paper values).
       sigma_p = 0.2                       leg-at-corner spread of eq. 10 (not printed;
                                           reading: the same as sigma_r).

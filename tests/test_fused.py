@@ -392,11 +392,7 @@ def test_run_fused_checks_its_arguments(scene_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty",
-                                  pytest.param("twelve", marks=pytest.mark.xfail(
-                                      reason="measured F1 0.74-0.86 (2026-12-18): full leg capacity, and tables "
-                                             "that three orphans support gain only a few nats "
-                                             "(benchmarks/NOTES.md)"))])
+@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty", "twelve"])
 def test_fused_map_on_arenas(name, tmp_path):
     arena = {"paper": paper_arena(),
              "rotated": Arena(((8.0, 8.0, 0.7), (20.0, 9.0, -1.2), (14.0, 21.0, 1.5))),
@@ -504,3 +500,39 @@ def test_the_mappers_free_space_follows_the_poses_it_is_given():
         mapper.contacts, mapper.poses, mapper.robot, mapper.domain, which=np.arange(count)).free)
     with pytest.raises(ValueError, match="visited"):
         mapper.free_space_of(np.zeros(count, bool))
+
+
+def test_blocks_of_the_ladders_give_the_run_of_all_of_them(scene_runs, monkeypatch):
+    # What the processes of a job do: each runs a block of the ladders, drawing what
+    # those ladders draw in a run of all of them; gathered, the blocks are that run.
+    from tactile_bb.distributed import Share
+    from tactile_bb.mapping import ladders
+
+    run = scene_runs["unswept"]
+    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
+    config = fused_config(settings)
+    model, data = _scene()
+    problem = F.FusedProblem(model, data)
+    empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, PARAMS)
+    states = F.initial_states(problem, empty, settings.num_rungs, 1, config)
+    blocks = [F.run_fused(jax.random.key(1), problem, states, geometric_ladder(2, 0.5), 60, 20, config=config,
+                          first_ladder=c, num_ladders=2) for c in range(2)]
+    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *blocks)
+    monkeypatch.setattr(ladders, "_allgather", lambda tree: stacked)
+    for index in range(2):
+        whole = ladders.gathered_run(blocks[index], Share(index, 2))
+        assert jax.tree.structure(whole) == jax.tree.structure(run)
+        for got, want in zip(jax.tree.leaves(whole), jax.tree.leaves(run)):
+            got, want = np.asarray(got), np.asarray(want)
+            assert got.shape == want.shape and got.dtype == want.dtype
+            if np.issubdtype(want.dtype, np.floating):
+                # A batch of another width may associate a sum otherwise: the running
+                # log-joints differ in their last bits (1e-14 measured), nothing else.
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+            else:  # every structure, parent, corner and count exactly
+                np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="block"):
+        F.run_fused(jax.random.key(1), problem, states, geometric_ladder(2, 0.5), 60, 20, config=config,
+                    first_ladder=2, num_ladders=2)
+    with pytest.raises(ValueError, match="do not divide over 3 processes"):
+        ladders.block_of(Share(0, 3), 4)

@@ -11,10 +11,10 @@ from scipy import stats
 import tactile_bb as tbb
 from tactile_bb.inference import (
     TRACE_COUNTS, Problem, SamplerConfig, anneal, anneal_many, geometric_ladder, paper_schedule,
-    parallel_tempering, run_tempered, support_ok,
+    run_tempered, support_ok,
 )
 
-from tactile_bb.inference.diagnostics import ess, run_diagnostics
+from tactile_bb.inference.diagnostics import ess
 
 from discrete_problem import MAX_LEGS, MAX_TABLES, canonical_from_board, enumerate_posterior, make_problem
 

@@ -604,11 +604,16 @@ class FusedRun(eqx.Module):
     stats: FusedStats
 
 
-def _step(key, move_key, states: FusedState, problem, betas, config: FusedConfig):
-    """One move (the type shared by every chain) for a flat batch of chains."""
+def _step(key, move_key, states: FusedState, problem, betas, config: FusedConfig, rows=None):
+    """One move (the type shared by every chain) for a flat batch of chains; with
+    ``rows = (ids, total)`` the chains are rows ``ids`` of a batch of ``total``, and
+    draw what those rows draw there."""
     probs = np.asarray(config.move_probs) / sum(config.move_probs)
     move = jax.random.choice(move_key, NUM_MOVES, p=jnp.asarray(probs))
-    keys = jax.random.split(key, (betas.shape[0], 2))
+    if rows is None:
+        keys = jax.random.split(key, (betas.shape[0], 2))
+    else:
+        keys = jax.random.split(key, (rows[1], 2))[rows[0]]
     draw_keys, accept_keys = keys[:, 0], keys[:, 1]
 
     def draw(fn):
@@ -634,20 +639,26 @@ def fused_step(key: PRNGKeyArray, states: FusedState, problem: FusedProblem, bet
 
 
 def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: int, thin: int, swap_every: int,
-         config: FusedConfig):
+         config: FusedConfig, first_ladder=None, num_ladders: int | None = None):
     R, C = ladder.shape[0], states.log_joint.shape[0] // ladder.shape[0]
     N = R * C
     labels = jnp.broadcast_to(jnp.arange(R)[:, None], (R, C)).astype(jnp.int32)
+    # A block of a job's ladders draws what those ladders draw in a run of all of them.
+    rows = columns = None
+    if num_ladders is not None:
+        global_rows = jnp.arange(R)[:, None] * num_ladders + first_ladder + jnp.arange(C)[None]
+        rows, columns = (global_rows.reshape(N), R * num_ladders), (first_ladder, num_ladders)
     flat_refresh = jax.vmap(lambda s: refresh(problem, s, config))
 
     def inner(carry, inputs):
         states, labels, stats, t = carry
         k_step, k_move, k_swap = jax.random.split(inputs, 3)
         betas = ladder[rung_of_state(labels)].reshape(N).astype(states.log_joint.dtype)
-        states, info = _step(k_step, k_move, states, problem, betas, config)
+        states, info = _step(k_step, k_move, states, problem, betas, config, rows)
         one_hot = jax.nn.one_hot(info.move, NUM_MOVES)
         due_swap = (t % swap_every) == swap_every - 1
-        new_labels, acc, att = swap_rungs(k_swap, states.log_joint.reshape(R, C), labels, ladder, (t // swap_every) % 2)
+        new_labels, acc, att = swap_rungs(k_swap, states.log_joint.reshape(R, C), labels, ladder, (t // swap_every) % 2,
+                                          columns)
         labels = jnp.where(due_swap, new_labels, labels)
         stats = FusedStats(stats.proposed + jnp.sum(one_hot, 0), stats.valid + jnp.sum(one_hot * info.valid[:, None], 0),
                            stats.accepted + jnp.sum(one_hot * info.accepted[:, None], 0),
@@ -724,10 +735,15 @@ def concatenate_runs(first: FusedRun, second: FusedRun) -> FusedRun:
 
 
 def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladder: Float[Array, " R"],
-              num_samples: int, thin: int, swap_every: int = 10, config: FusedConfig = FusedConfig()) -> FusedRun:
+              num_samples: int, thin: int, swap_every: int = 10, config: FusedConfig = FusedConfig(),
+              first_ladder: int = 0, num_ladders: int | None = None) -> FusedRun:
     """Parallel tempering of the arena board from ``states`` (``R * C`` rows, as
     ``initial_states`` or a previous run's ``states`` give): ``num_samples * thin``
-    steps, recording the beta = 1 chains every ``thin`` steps."""
+    steps, recording the beta = 1 chains every ``thin`` steps. With ``num_ladders``
+    the ``C`` ladders are ladders ``first_ladder ..`` of a run of ``num_ladders``, and
+    each gives what it gives there, bit for bit: the processes of a job run blocks of
+    one run's ladders (ladders never interact, and every step's move type is drawn
+    from ``key`` alone)."""
     ladder = jnp.asarray(ladder)
     if ladder.ndim != 1 or ladder.shape[0] < 1 or not bool(jnp.all((ladder > 0) & (ladder <= 1))):
         raise ValueError("ladder must be a non-empty 1-D array of inverse temperatures in (0, 1]")
@@ -737,7 +753,12 @@ def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladd
     for name, value in (("num_samples", num_samples), ("thin", thin), ("swap_every", swap_every)):
         if isinstance(value, bool) or int(value) != value or int(value) < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if num_ladders is not None and not (isinstance(num_ladders, int) and 0 <= first_ladder
+                                        and first_ladder + n // ladder.shape[0] <= num_ladders):
+        raise ValueError(f"first_ladder {first_ladder} and num_ladders {num_ladders}: the states' "
+                         f"{n // ladder.shape[0]} ladders must be a block of the run's")
     config = config.for_model(problem.model)
     # States from another run are re-evaluated against this run's data.
     states = _refresh_all(problem, states, config)
-    return run_jit(key, problem, states, ladder, int(num_samples), int(thin), int(swap_every), config)
+    block = {} if num_ladders is None else dict(first_ladder=jnp.int32(first_ladder), num_ladders=num_ladders)
+    return run_jit(key, problem, states, ladder, int(num_samples), int(thin), int(swap_every), config, **block)

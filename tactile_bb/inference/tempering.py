@@ -55,11 +55,15 @@ def swap_rungs(
     state_of_rung: Int[Array, "R C"],
     ladder: Float[Array, " R"],
     parity: Int[Array, ""],
+    columns: tuple[Int[Array, ""], int] | None = None,
 ) -> tuple[Int[Array, "R C"], Bool[Array, "R-1 C"], Bool[Array, " R-1"]]:
     """One replica-exchange round between neighbours ``(a, a+1)`` with ``a % 2 == parity``.
 
     ``log_target`` holds each *state row*'s untempered log-density. Returns the new
-    labels, which pairs accepted, and which pairs were attempted this round.
+    labels, which pairs accepted, and which pairs were attempted this round. With
+    ``columns = (first, total)`` the ``C`` ladders are ladders ``first .. first + C - 1``
+    of ``total``, and draw the random numbers those ladders draw in a run of all
+    ``total`` (a process running a block of a job's ladders).
     """
     R = ladder.shape[0]
     if R < 2:
@@ -69,7 +73,11 @@ def swap_rungs(
     lower = jnp.arange(R - 1)
     attempted = (lower % 2) == parity
     log_ratio = (ladder[:-1, None] - ladder[1:, None]) * (at_rung[1:] - at_rung[:-1])
-    u = jax.random.uniform(key, log_ratio.shape)
+    if columns is None:
+        u = jax.random.uniform(key, log_ratio.shape)
+    else:
+        first, total = columns
+        u = jax.lax.dynamic_slice_in_dim(jax.random.uniform(key, (R - 1, total)), first, log_ratio.shape[1], 1)
     accept = attempted[:, None] & (jnp.log(u) < log_ratio)
     up = jnp.concatenate([accept, jnp.zeros((1,) + accept.shape[1:], bool)])  # rung r swaps with r+1
     down = jnp.concatenate([jnp.zeros((1,) + accept.shape[1:], bool), accept])  # rung r swaps with r-1

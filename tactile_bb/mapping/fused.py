@@ -29,12 +29,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from tactile_bb.checkpoint import Checkpoint, digest_of
+from tactile_bb.distributed import Share
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import geometric_ladder, rhat
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
                                        run_fused, run_jit, rung_ordered_states)
+from tactile_bb.mapping.ladders import block_of, gathered_counts, gathered_run
 from tactile_bb.mapping.per_pose import model_params, report_noise, simulate_reports
 from tactile_bb.mapping.stages import Stages
 from tactile_bb.mapping.scoring import distance_to_walls, heading_error, inside_walls, match_tables
@@ -96,7 +98,7 @@ class FusedSettings:
                 raise ValueError("FusedSettings.table_sizes must be ((width, breadth[, leg_width]), ...), "
                                  f"got {self.table_sizes!r}")
             try:
-                TableClasses.of([list(z[:2]) + [z[2] if len(z) == 3 else 1.0] for z in self.table_sizes])
+                TableClasses.checked([list(z[:2]) + [z[2] if len(z) == 3 else 1.0] for z in self.table_sizes])
             except ValueError as err:
                 raise ValueError(f"FusedSettings.table_sizes: {err}") from None
         for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "min_rounds",
@@ -147,12 +149,23 @@ class FusedSettings:
         return max(sizes, key=lambda s: math.hypot(*s))
 
 
+# The leg-at-corner normaliser alpha of eq. 9 on the arena's board. The paper's 1.5
+# was set for one pose's board, where nothing stands against a hallucinated leg; on
+# the arena's, the swept free space and every pose's reports do, and at 1.5 a table
+# over three seen legs gained only 2-5 nats over three orphans: on twelve tables in a
+# 36 x 36 dm arena three of them stayed below existence 0.5 (F1 0.857). At 5 that map
+# has F1 1.0; at 15 (the Gaussian normaliser) too, but phantom tables flicker at
+# existence 0.05-0.2 and the rounds run to their cap (benchmarks/NOTES.md).
+FUSED_ALPHA = 5.0
+
+
 def matched_params(arena: Arena, noise: NoiseModel, sensor: PhysicalSensor | None = None,
                    told_sizes: bool = True) -> ModelParams:
     """The model's constants for the fused map: the paper's, with sigma_r and
     sigma_theta at least the reports' own spreads (a model told 0.2 dm of a sensor
-    that errs by 0.5 dm finds no table). With ``told_sizes`` the table size and leg
-    width are the arena's; without, the paper's (the rival sizes are the settings')."""
+    that errs by 0.5 dm finds no table), and alpha ``FUSED_ALPHA``. With
+    ``told_sizes`` the table size and leg width are the arena's; without, the
+    paper's (the rival sizes are the settings')."""
     if sensor is not None:
         params = model_params(arena, sensor)
     else:
@@ -160,6 +173,7 @@ def matched_params(arena: Arena, noise: NoiseModel, sensor: PhysicalSensor | Non
         sigma_r, sigma_theta = max(float(base.sigma_r), noise.sigma_r), max(float(base.sigma_theta), noise.sigma_theta)
         params = ModelParams.paper(table_width=arena.table_size[0], table_breadth=arena.table_size[1],
                                    leg_width=arena.leg_width, sigma_r=sigma_r, sigma_theta=sigma_theta)
+    params = params.replace(alpha=FUSED_ALPHA)
     if told_sizes:
         return params
     paper = ModelParams.paper()
@@ -453,7 +467,15 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     count so far) is saved there after every round; with ``resume`` a run of the same
     reports, settings, model and seed continues from the last round saved, and gives
     the result of an uninterrupted run bit for bit (a checkpoint of anything else is
-    refused with ``CheckpointError``)."""
+    refused with ``CheckpointError``).
+
+    In a multi-process job (``tactile_bb.distributed``) the processes split the
+    ladders (``settings.num_chains`` must divide over them) and every one returns the
+    map a one-process run gives; such a run is not checkpointed."""
+    share = Share(jax.process_index(), jax.process_count())
+    if share.count > 1 and checkpoint is not None:
+        raise ValueError("checkpoint: a fused map split over processes is not checkpointed")
+    block_of(share, settings.num_chains)  # fails now, not after the contacts
     stages = Stages("fused map", 4, progress)
     noise = report_noise(noise, sensor)
     params = matched_params(arena, noise, sensor, settings.table_sizes is None) if params is None else params
@@ -484,7 +506,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
         saved = Checkpoint(checkpoint, "fused", digest)
     run = _sample_until_mixed(k_fused, model, data, settings, None,
                               lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"),
-                              checkpoint=saved, resume=resume)
+                              checkpoint=saved, resume=resume, share=share)
     stages.end("inference", run.states.log_joint)
     stages.begin("summary")
     tables, diagnostics = summarise(run, settings)
@@ -546,12 +568,16 @@ def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
 
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
                         on_round=lambda index, rhat: None, checkpoint: Checkpoint | None = None,
-                        resume: bool = False) -> FusedRun:
+                        resume: bool = False, share: Share = Share()) -> FusedRun:
     """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
     so (one compiled run); ``on_round(rounds_done, rhat)`` hears of each further
     round before it runs. Round ``r`` draws from ``fold_in(key, r)`` (round 0 from
     ``key``), so the rounds saved to ``checkpoint`` and those run after a resume make
-    the same run."""
+    the same run. In a multi-process job (``share``) each process runs its block of
+    the ladders, the stop rule reads every ladder's counts, and the run returned is
+    every ladder's (``tactile_bb.mapping.ladders``)."""
+    if share.count > 1 and (checkpoint is not None or previous is not None):
+        raise ValueError("a fused map split over processes starts afresh and is not checkpointed")
     loaded = None
     if checkpoint is not None and resume:
         one_round = _run_like(model, data, settings, previous)
@@ -562,19 +588,19 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
 
         loaded = checkpoint.load(like)
     if loaded is None:
-        run, rounds = _sample(key, model, data, settings, previous), 1
+        run, rounds = _sample(key, model, data, settings, previous, share), 1
         if checkpoint is not None:
             checkpoint.save(run, rounds)
     else:
         run, rounds = loaded
-    while stop_reason(counts := cold_table_counts(run), settings) is None:
+    while stop_reason(counts := gathered_counts(cold_table_counts(run), share), settings) is None:
         on_round(rounds, count_rhat(counts, settings.burn_in))
-        more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run))
+        more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run), share)
         run = concatenate_runs(run, more)
         rounds += 1
         if checkpoint is not None:
             checkpoint.save(run, rounds)
-    return run
+    return gathered_run(run, share)
 
 
 def _run_like(model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:
@@ -591,16 +617,19 @@ def _run_like(model: ArenaModel, data, settings: FusedSettings, previous) -> Fus
                                  settings.thin, swap_every, config)
 
 
-def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:
+def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous, share: Share = Share()) -> FusedRun:
+    """One round: of every ladder, or of this process's block of them (``share``)."""
     problem = FusedProblem(model, data)
     config = fused_config(settings, model.params)
+    first, size = block_of(share, settings.num_chains)
     if previous is None:
         empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, model.params)
-        states = initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
+        states = initial_states(problem, empty, settings.num_rungs, size, config)
     else:
         states = previous
     ladder = geometric_ladder(settings.num_rungs, settings.beta_min)
-    return run_fused(key, problem, states, ladder, settings.num_samples, settings.thin, config=config)
+    block = {} if share.count == 1 else dict(first_ladder=first, num_ladders=settings.num_chains)
+    return run_fused(key, problem, states, ladder, settings.num_samples, settings.thin, config=config, **block)
 
 
 def fused_config(settings: FusedSettings, params: ModelParams | None = None) -> FusedConfig:

@@ -227,7 +227,7 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     if settings.polish:
         # On one device: the sampler's boards are bit-identical for any device split,
         # but BFGS would amplify the last-bit differences of another shard layout.
-        boards, polish_shapelets = jax.device_put((boards, shapelets), jax.devices()[0])
+        boards, polish_shapelets = jax.device_put((boards, shapelets), jax.local_devices()[0])
         boards = _polish_jit(params, boards, polish_shapelets, settings.polish_steps)
     stages.end("polish", boards)
     stages.begin("scoring")

@@ -48,6 +48,18 @@ class TableClasses(eqx.Module):
         """Classes from ``sizes`` ``[[width, breadth, leg_width], ...]`` (dm) and prior
         weights (uniform by default; normalised here). Raises ``ValueError`` naming
         the argument on a bad size or weight."""
+        sizes, weights, names = cls.checked(sizes, prior, names)
+        dtype = jnp.zeros(()).dtype
+        log_prior = np.log(weights / weights.sum())
+        square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
+        return cls(jnp.asarray(sizes, dtype), jnp.asarray(log_prior, dtype),
+                   jnp.asarray(log_prior - np.log(2.0) * square, dtype), jnp.asarray(np.unique(sizes[:, 2]), dtype), names)
+
+    @staticmethod
+    def checked(sizes, prior=None, names=None) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+        """``of``'s arguments checked, as NumPy sizes ``[K, 3]``, weights ``[K]`` and
+        names (no JAX array is made: settings check their sizes before a
+        multi-process job has started JAX)."""
         sizes = np.asarray(sizes, float)
         if sizes.ndim != 2 or sizes.shape[1] != 3 or sizes.shape[0] < 1:
             raise ValueError(f"sizes must be [[width, breadth, leg_width], ...], got shape {sizes.shape}")
@@ -61,11 +73,7 @@ class TableClasses(eqx.Module):
         names = tuple(f"{w:g}x{b:g}" for w, b, _ in sizes) if names is None else tuple(names)
         if len(names) != len(sizes):
             raise ValueError(f"names must name {len(sizes)} classes, got {len(names)}")
-        dtype = jnp.zeros(()).dtype
-        log_prior = np.log(weights / weights.sum())
-        square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
-        return cls(jnp.asarray(sizes, dtype), jnp.asarray(log_prior, dtype),
-                   jnp.asarray(log_prior - np.log(2.0) * square, dtype), jnp.asarray(np.unique(sizes[:, 2]), dtype), names)
+        return sizes, weights, names
 
     @property
     def num_classes(self) -> int:
