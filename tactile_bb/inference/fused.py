@@ -741,9 +741,10 @@ def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladd
     ``initial_states`` or a previous run's ``states`` give): ``num_samples * thin``
     steps, recording the beta = 1 chains every ``thin`` steps. With ``num_ladders``
     the ``C`` ladders are ladders ``first_ladder ..`` of a run of ``num_ladders``, and
-    each gives what it gives there, bit for bit: the processes of a job run blocks of
-    one run's ladders (ladders never interact, and every step's move type is drawn
-    from ``key`` alone)."""
+    each draws what it draws there: the processes of a job run blocks of one run's
+    ladders (ladders never interact, and every step's move type is drawn from ``key``
+    alone). The blocks take the same moves; their floats may differ from the whole
+    run's in the last bits (another batch width, another order of summation)."""
     ladder = jnp.asarray(ladder)
     if ladder.ndim != 1 or ladder.shape[0] < 1 or not bool(jnp.all((ladder > 0) & (ladder <= 1))):
         raise ValueError("ladder must be a non-empty 1-D array of inverse temperatures in (0, 1]")

@@ -1,8 +1,10 @@
 """The fused map's ladders spread over the processes of a ``jax.distributed`` job.
 
 Process ``p`` of ``P`` runs ladders ``p C/P .. (p + 1) C/P - 1`` of the ``C`` the
-settings ask for (``run_fused(..., first_ladder, num_ladders)``: each gives what it
-gives in a one-process run, bit for bit). Ladders never interact, so the processes
+settings ask for (``run_fused(..., first_ladder, num_ladders)``: each draws what it
+draws in a one-process run, so it takes the same moves; a batch of another width may
+sum in another order, and the running log-joints differ in their last bits, about
+1e-14 relative, tested). Ladders never interact, so the processes
 meet only between rounds: the table counts of every ladder for the stop rule, and
 at the end the whole run, both gathered with ``process_allgather`` (every process
 gets them, so every process takes the same decisions and builds the same map).
