@@ -72,6 +72,7 @@ def _noise(spec: str):
 def cmd_map(args) -> int:
     from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.plotting import montage
     from tactile_bb.sim.contacts import noise_preset
 
@@ -81,8 +82,6 @@ def cmd_map(args) -> int:
     arena, noise = _arena(args.arena), noise_preset(_noise(args.noise))  # fail before any work
     sizes = _table_sizes(args.sizes)
     if sizes is not None:
-        from tactile_bb.mapping.fused import FusedSettings
-
         FusedSettings(table_sizes=sizes)  # a bad size is named now, not after the per-pose map
     out = check_output_folder(args.out)
     if share.count > 1 and (args.mode == "paper" or args.resume):
@@ -98,8 +97,6 @@ def cmd_map(args) -> int:
         sensor = calibrate(args.seed, PhysicalSensorSettings.fast() if args.fast else PhysicalSensorSettings())
         print(f"radial se {sensor.radial_se_mm:.2f} mm, orientation se {sensor.orientation_se_deg:.1f} deg: "
               f"sigma_r {sensor.sigma_r:.3f} dm, sigma_theta {sensor.sigma_theta:.3f} rad", flush=True)
-    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
-
     fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
     fused = None
     if share.count > 1:

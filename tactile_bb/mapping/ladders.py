@@ -44,7 +44,7 @@ def gathered_counts(counts: np.ndarray, share: Share) -> np.ndarray:
     """The table counts ``[N, C]`` of every ladder from this process's ``[N, C/P]``."""
     if share.count == 1:
         return counts
-    parts = np.asarray(_allgather(counts))  # [P, N, C/P]
+    parts = _allgather(counts)  # [P, N, C/P]
     return np.concatenate(list(parts), axis=1)
 
 
