@@ -72,7 +72,7 @@ def _noise(spec: str):
 def cmd_map(args) -> int:
     from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.mapping import MappingSettings, run_mapping
-    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
+    from tactile_bb.mapping.fused import FusedSettings, checkpoint_name, run_fused_mapping
     from tactile_bb.plotting import montage
     from tactile_bb.sim.contacts import noise_preset
 
@@ -84,9 +84,8 @@ def cmd_map(args) -> int:
     if sizes is not None:
         FusedSettings(table_sizes=sizes)  # a bad size is named now, not after the per-pose map
     out = check_output_folder(args.out)
-    if share.count > 1 and (args.mode == "paper" or args.resume):
-        raise ValueError("a map split over processes splits the fused map's ladders: it needs --mode fused, "
-                         "and is not checkpointed (no --resume)")
+    if share.count > 1 and args.mode == "paper":
+        raise ValueError("a map split over processes splits the fused map's ladders: it needs --mode fused")
     settings = MappingSettings.fast() if args.fast else MappingSettings(acceptance=args.acceptance)
     num_poses = settings.grid[0] * settings.grid[1] * settings.grid[2]
     sensor = None
@@ -99,12 +98,16 @@ def cmd_map(args) -> int:
               f"sigma_r {sensor.sigma_r:.3f} dm, sigma_theta {sensor.sigma_theta:.3f} rad", flush=True)
     fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
     fused = None
+    checkpoint = out / "checkpoint"
+    if args.resume and (checkpoint / f"{checkpoint_name(share)}.json").exists():
+        print(f"resuming the fused map from {checkpoint}", flush=True)
     if share.count > 1:
         # Every process runs its ladders at once (they meet between rounds); then the
         # first adds the per-pose map and writes the files.
         print(f"process {share.index} of {share.count}: fused map of {num_poses} poses, "
               f"{fused_settings.num_chains // share.count} of its {fused_settings.num_chains} ladders", flush=True)
-        fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=share.index == 0, sensor=sensor)
+        fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=share.index == 0, sensor=sensor,
+                                  checkpoint=checkpoint, resume=args.resume)
         if share.index > 0:
             return 0
     label = f"{noise.name} noise" if sensor is None else "physical sensor"
@@ -126,9 +129,6 @@ def cmd_map(args) -> int:
     from tactile_bb.plotting import fused_map_figure
 
     if fused is None:
-        checkpoint = out / "checkpoint"
-        if args.resume and (checkpoint / "fused.json").exists():
-            print(f"resuming the fused map from {checkpoint}", flush=True)
         fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
                                   checkpoint=checkpoint, resume=args.resume)
     f = fused.metrics
@@ -225,6 +225,7 @@ def cmd_explore(args) -> int:
     from tactile_bb.plotting import plot_exploration
     from tactile_bb.sim.contacts import noise_preset
 
+    share = _join_job(args)  # before anything starts JAX
     noise = _noise(args.noise)
     noise_preset(noise)
     policies = [p.strip() for p in args.policies.split(",") if p.strip()] if args.policies else list(POLICIES)
@@ -235,7 +236,9 @@ def cmd_explore(args) -> int:
         settings = ExploreSettings(**{**{f: getattr(settings, f) for f in settings.__dataclass_fields__},
                                       "num_poses": args.poses})
     out = check_output_folder(args.out)
-    summary = run_exploration_experiment(args.arenas, out, policies, noise, settings)
+    summary = run_exploration_experiment(args.arenas, out, policies, noise, settings, share=share)
+    if share.index != 0:
+        return 0
     plot_exploration(summary, out / "explore.png")
     for policy, entry in summary["policies"].items():
         reach = summary.get("poses_to_random_final_f1", {}).get(policy)
@@ -370,6 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", default="realistic", help="noiseless | realistic | noisy | 'sigma_r,sigma_theta'")
     p.add_argument("--fast", action="store_true", help="fewer chains and steps, 12 poses")
     p.add_argument("--out", required=True)
+    _job_arguments(p)
     p.set_defaults(fn=cmd_explore)
 
     p = sub.add_parser("physics-dataset", help="simulate whisker strain datasets (MuJoCo)")

@@ -70,6 +70,11 @@ def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypat
     # Another seed's run refuses the checkpoint.
     with pytest.raises(CheckpointError, match="belongs to another run"):
         run_fused_mapping(ARENA, "realistic", 1, SETTINGS, checkpoint=tmp_path / "cut", resume=True)
+    # So does one saved by a job of another number of processes, before any work.
+    (tmp_path / "job").mkdir()
+    (tmp_path / "job" / "fused-0-of-2.json").write_text("{}")
+    with pytest.raises(CheckpointError, match="fused-0-of-2.json, saved by a run of another number of processes"):
+        run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "job", resume=True)
 
 
 def _saved(tmp_path):

@@ -4,7 +4,8 @@ Arena k is ``random_arena(k)`` (six tables; its reports use seed k), explored on
 per policy from the same start. Each policy is a resumable sweep
 (``tactile_bb.sweep``) in ``DIR/<policy>/``: a finished (policy, arena) run is kept,
 keyed by a hash of everything that determines it, and processes sharing ``DIR``
-split the runs. ``DIR/explore.json`` holds, for each policy, the mean and spread over
+split the runs; in a multi-process job (``tactile_bb.distributed``) each process
+starts on its own share of the arenas and the first writes the summary. ``DIR/explore.json`` holds, for each policy, the mean and spread over
 arenas of the fused map's F1 after each number of poses, and the comparisons the
 targets name.
 """
@@ -20,6 +21,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from tactile_bb.distributed import Share, barrier
 from tactile_bb.exploration.loop import POLICIES, Explorer, ExploreSettings, poses_to_reach
 from tactile_bb.files import write_json
 from tactile_bb.sim.arena import random_arena
@@ -88,8 +90,11 @@ def summarise_policies(rows_by_policy: dict[str, list[dict]], num_poses: int) ->
 
 
 def run_exploration_experiment(num_arenas: int, out, policies=POLICIES, noise="realistic",
-                               settings: ExploreSettings = ExploreSettings(), progress: bool = True) -> dict:
-    """Every policy on ``random_arena(1 .. num_arenas)``; writes and returns the summary."""
+                               settings: ExploreSettings = ExploreSettings(), progress: bool = True,
+                               share: Share = Share()) -> dict:
+    """Every policy on ``random_arena(1 .. num_arenas)``; writes and returns the summary
+    (in a job of several processes, ``share``, every process returns it and process 0
+    writes it)."""
     if isinstance(num_arenas, bool) or int(num_arenas) != num_arenas or num_arenas < 1:
         raise ValueError(f"num_arenas must be an integer >= 1, got {num_arenas!r}")
     unknown = [p for p in policies if p not in POLICIES]
@@ -97,13 +102,15 @@ def run_exploration_experiment(num_arenas: int, out, policies=POLICIES, noise="r
         raise ValueError(f"policies: unknown {unknown[0]!r}; choose from {POLICIES}")
     out = Path(out)
     arenas = list(range(1, int(num_arenas) + 1))
+    # A job's processes start on disjoint arenas (each builds the worlds of its own).
+    own_first = sorted(arenas, key=lambda index: not share.owns(index - 1))
     rows: dict[tuple[str, int], dict] = {}
     # Arenas outer, policies inner: one arena's world (its reports, its pose graph) is
     # built once for all policies. Each call computes one (policy, arena) run or finds
     # it done; a run another process has claimed is passed over, and waited for only
     # once nothing else is left, so that processes sharing the folder split the work.
     for wait in (False, True):
-        for index in arenas:
+        for index in own_first:
             for policy in policies:
                 if (policy, index) in rows:
                     continue
@@ -118,7 +125,10 @@ def run_exploration_experiment(num_arenas: int, out, policies=POLICIES, noise="r
     summary = summarise_policies(rows, settings.num_poses)
     summary["noise"] = str(noise)
     summary["settings"] = dataclasses.asdict(settings)
-    write_json(out / "explore.json", summary)
+    if share.count > 1:
+        barrier(f"exploration of {len(arenas)} arenas")
+    if share.index == 0:
+        write_json(out / "explore.json", summary)
     return summary
 
 

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tactile_bb.checkpoint import Checkpoint, digest_of
+from tactile_bb.checkpoint import Checkpoint, CheckpointError, digest_of
 from tactile_bb.distributed import Share
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
@@ -36,7 +36,7 @@ from tactile_bb.inference import geometric_ladder, rhat
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
                                        run_fused, run_jit, rung_ordered_states)
-from tactile_bb.mapping.ladders import block_of, gathered_counts, gathered_run
+from tactile_bb.mapping.ladders import block_of, fewest, gathered_counts, gathered_run
 from tactile_bb.mapping.per_pose import model_params, report_noise, simulate_reports
 from tactile_bb.mapping.stages import Stages
 from tactile_bb.mapping.scoring import distance_to_walls, heading_error, inside_walls, match_tables
@@ -471,11 +471,12 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
 
     In a multi-process job (``tactile_bb.distributed``) the processes split the
     ladders (``settings.num_chains`` must divide over them) and every one returns the
-    map a one-process run gives; such a run is not checkpointed."""
+    map a one-process run gives; each saves its own ladders (``fused-<p>-of-<P>``), and
+    the job resumes with as many processes."""
     share = Share(jax.process_index(), jax.process_count())
-    if share.count > 1 and checkpoint is not None:
-        raise ValueError("checkpoint: a fused map split over processes is not checkpointed")
     block_of(share, settings.num_chains)  # fails now, not after the contacts
+    if checkpoint is not None and resume:
+        _check_layout(Path(checkpoint), share)
     stages = Stages("fused map", 4, progress)
     noise = report_noise(noise, sensor)
     params = matched_params(arena, noise, sensor, settings.table_sizes is None) if params is None else params
@@ -503,7 +504,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     if checkpoint is not None:
         digest = digest_of("fused map", dataclasses.asdict(settings), dataclasses.asdict(params), int(seed),
                            jax.tree.leaves(data))
-        saved = Checkpoint(checkpoint, "fused", digest)
+        saved = Checkpoint(checkpoint, checkpoint_name(share), digest)
     run = _sample_until_mixed(k_fused, model, data, settings, None,
                               lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"),
                               checkpoint=saved, resume=resume, share=share)
@@ -566,6 +567,23 @@ def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
     return None
 
 
+def checkpoint_name(share: Share = Share()) -> str:
+    """The name of a fused map's checkpoint: ``fused``, or in a job of ``P`` processes
+    ``fused-<p>-of-<P>`` for the ladders of process ``p``."""
+    return "fused" if share.count == 1 else f"fused-{share.index}-of-{share.count}"
+
+
+def _check_layout(folder: Path, share: Share) -> None:
+    """A resume finds its own checkpoint, or none of any run: not another job layout's."""
+    mine = checkpoint_name(share)
+    if (folder / f"{mine}.json").exists():
+        return
+    others = sorted(p.name for p in folder.glob("fused*.json") if p.stem == "fused" or p.stem.startswith("fused-"))
+    if others:
+        raise CheckpointError(f"checkpoint {folder} holds {others[0]}, saved by a run of another number of processes; "
+                              f"resume it with as many processes (this run would save {mine}.json)")
+
+
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
                         on_round=lambda index, rhat: None, checkpoint: Checkpoint | None = None,
                         resume: bool = False, share: Share = Share()) -> FusedRun:
@@ -575,42 +593,56 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
     ``key``), so the rounds saved to ``checkpoint`` and those run after a resume make
     the same run. In a multi-process job (``share``) each process runs its block of
     the ladders, the stop rule reads every ladder's counts, and the run returned is
-    every ladder's (``tactile_bb.mapping.ladders``)."""
-    if share.count > 1 and (checkpoint is not None or previous is not None):
-        raise ValueError("a fused map split over processes starts afresh and is not checkpointed")
-    loaded = None
+    every ladder's (``tactile_bb.mapping.ladders``); each process checkpoints its own
+    block."""
+    if share.count > 1 and previous is not None:
+        raise ValueError("a fused map split over processes starts afresh")
+    run, held = None, 0  # the rounds this process holds
     if checkpoint is not None and resume:
-        one_round = _run_like(model, data, settings, previous)
+        one_round = _run_like(model, data, settings, previous, block_of(share, settings.num_chains)[1])
 
         def like(rounds):  # the samples of every round so far, end to end
             grown = lambda x: jax.ShapeDtypeStruct((rounds * x.shape[0],) + x.shape[1:], x.dtype)
             return eqx.tree_at(lambda r: r.samples, one_round, jax.tree.map(grown, one_round.samples))
 
-        loaded = checkpoint.load(like)
-    if loaded is None:
-        run, rounds = _sample(key, model, data, settings, previous, share), 1
+        run, held = checkpoint.load(like) or (None, 0)
+    # A job killed between two processes' saves goes on from the rounds every process
+    # holds; a process that saved a later round reads it from its checkpoint instead
+    # of sampling it again (every process saw the stop rule let that round run).
+    rounds = fewest(held, share)
+
+    def next_round():
+        nonlocal run, held
+        if held > rounds:
+            return
+        more = _sample(jax.random.fold_in(key, rounds) if rounds else key, model, data, settings,
+                       previous if run is None else rung_ordered_states(run), share)
+        run, held = (more if run is None else concatenate_runs(run, more)), held + 1
         if checkpoint is not None:
-            checkpoint.save(run, rounds)
-    else:
-        run, rounds = loaded
-    while stop_reason(counts := gathered_counts(cold_table_counts(run), share), settings) is None:
+            checkpoint.save(run, held)
+
+    if rounds == 0:
+        next_round()
+        rounds = 1
+    while stop_reason(counts := gathered_counts(cold_table_counts(run)[:rounds * settings.num_samples], share),
+                      settings) is None:
         on_round(rounds, count_rhat(counts, settings.burn_in))
-        more = _sample(jax.random.fold_in(key, rounds), model, data, settings, rung_ordered_states(run), share)
-        run = concatenate_runs(run, more)
+        next_round()
         rounds += 1
-        if checkpoint is not None:
-            checkpoint.save(run, rounds)
+    if held != rounds:
+        raise CheckpointError(f"checkpoint {checkpoint.record}: this process saved {held} rounds, the job stopped after "
+                              f"{rounds}; the processes' checkpoints are of different runs")
     return gathered_run(run, share)
 
 
-def _run_like(model: ArenaModel, data, settings: FusedSettings, previous) -> FusedRun:
-    """The structure, shapes and dtypes of one round's run (traced, not run): what a
-    checkpoint's leaves are read into."""
+def _run_like(model: ArenaModel, data, settings: FusedSettings, previous, num_ladders: int) -> FusedRun:
+    """The structure, shapes and dtypes of one round's run of ``num_ladders`` ladders
+    (traced, not run): what a checkpoint's leaves are read into."""
     problem = FusedProblem(model, data)
     config = fused_config(settings, model.params).for_model(model)
     if previous is None:
         empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, model.params)
-        previous = initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
+        previous = initial_states(problem, empty, settings.num_rungs, num_ladders, config)
     ladder = jnp.asarray(geometric_ladder(settings.num_rungs, settings.beta_min))
     swap_every = 10  # run_fused's default, which _sample keeps
     return eqx.filter_eval_shape(run_jit, jax.random.key(0), problem, previous, ladder, settings.num_samples,

@@ -4,10 +4,11 @@ Process ``p`` of ``P`` runs ladders ``p C/P .. (p + 1) C/P - 1`` of the ``C`` th
 settings ask for (``run_fused(..., first_ladder, num_ladders)``: each draws what it
 draws in a one-process run, so it takes the same moves; a batch of another width may
 sum in another order, and the running log-joints differ in their last bits, about
-1e-14 relative, tested). Ladders never interact, so the processes
-meet only between rounds: the table counts of every ladder for the stop rule, and
-at the end the whole run, both gathered with ``process_allgather`` (every process
-gets them, so every process takes the same decisions and builds the same map).
+1e-14 relative, tested). Ladders never interact, so the processes meet only
+between rounds: the table counts of every ladder for the stop rule (and, on a
+resume, the rounds every process's checkpoint holds), and at the end the whole run,
+all gathered with ``process_allgather`` (every process gets them, so every process
+takes the same decisions and builds the same map).
 """
 
 from __future__ import annotations
@@ -38,6 +39,13 @@ def block_of(share: Share, num_ladders: int) -> tuple[int, int]:
 def _allgather(tree):
     """Every process's ``tree``, stacked: each leaf ``[P, ...]`` (NumPy)."""
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree))
+
+
+def fewest(count: int, share: Share) -> int:
+    """The smallest of every process's ``count`` (``count`` itself in one process)."""
+    if share.count == 1:
+        return int(count)
+    return int(np.min(_allgather(np.int32(count))))
 
 
 def gathered_counts(counts: np.ndarray, share: Share) -> np.ndarray:
