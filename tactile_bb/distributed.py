@@ -41,6 +41,11 @@ class Share(NamedTuple):
         """Whether work item ``i`` is offered to this process first."""
         return i % self.count == self.index
 
+    def own_first(self, num_items: int) -> list[int]:
+        """Work items ``0 .. num_items - 1``, this process's own first (in order), then
+        the others': the processes of a job start on disjoint items."""
+        return sorted(range(num_items), key=lambda i: not self.owns(i))
+
 
 def _env_int(name: str) -> int | None:
     value = os.environ.get(name)

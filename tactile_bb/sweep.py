@@ -103,8 +103,7 @@ def run_sweep(arena, noises, seeds, out: str | Path, settings=MappingSettings(),
             digest = run_digest(key)
             configs.append((noise, seed, the_arena, key, digest, runs / f"{noise}_seed{seed}_{digest}"))
     rows: dict[int, dict] = {}
-    # Its own share first: the processes of a job start on disjoint configurations.
-    pending = sorted(range(len(configs)), key=lambda i: not share.owns(i))
+    pending = share.own_first(len(configs))
     with tqdm(total=len(configs), desc="sweep", disable=not progress) as bar:
         while pending:
             waiting = []

@@ -129,6 +129,7 @@ def test_a_job_is_described_whole_or_not_at_all(monkeypatch):
     with pytest.raises(ValueError, match="JAX_NUM_PROCESSES must be an integer"):
         start()
     assert [i for i in range(7) if Share(1, 3).owns(i)] == [1, 4]
+    assert Share(1, 3).own_first(7) == [1, 4, 0, 2, 3, 5, 6]
 
 
 def _tactile_bb(*args) -> subprocess.Popen:

@@ -103,7 +103,7 @@ def run_exploration_experiment(num_arenas: int, out, policies=POLICIES, noise="r
     out = Path(out)
     arenas = list(range(1, int(num_arenas) + 1))
     # A job's processes start on disjoint arenas (each builds the worlds of its own).
-    own_first = sorted(arenas, key=lambda index: not share.owns(index - 1))
+    own_first = [arenas[i] for i in share.own_first(len(arenas))]
     rows: dict[tuple[str, int], dict] = {}
     # Arenas outer, policies inner: one arena's world (its reports, its pose graph) is
     # built once for all policies. Each call computes one (policy, arena) run or finds
