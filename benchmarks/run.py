@@ -303,15 +303,21 @@ print(*times)
 """
 
 
-def first_and_second(mode: str, quick: bool, cache_dir, xla_flags: str | None = None) -> tuple[float, float]:
+def first_and_second(mode: str, quick: bool, cache_dir, xla_flags: str | None = None,
+                     exported: bool = True) -> tuple[float, float]:
     """Wall times of a first and a second map (seeds 0, 1) in a fresh process whose
     persistent compilation cache is ``cache_dir`` (as the command line runs them),
-    with ``XLA_FLAGS`` replaced by ``xla_flags`` if given."""
+    with ``XLA_FLAGS`` replaced by ``xla_flags`` if given; without ``exported`` the
+    exported-program store is off (every program traced in the process)."""
     import os
     import subprocess
 
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    from tactile_bb.compilation import ENV_EXPORTED
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
     env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
+    if not exported:
+        env[ENV_EXPORTED] = "off"
     if xla_flags is not None:
         env["XLA_FLAGS"] = xla_flags
     out = subprocess.run([sys.executable, "-c", _FIRST_AND_SECOND, mode, "quick" if quick else "full"], env=env,
@@ -325,14 +331,21 @@ def first_and_second(mode: str, quick: bool, cache_dir, xla_flags: str | None = 
 def compile_rows(name: str, mode: str, quick: bool):
     """``{name}`` (a second run), ``{name}_compile`` (a first run's extra time, a cold
     compilation cache) and ``{name}_compile_cached`` (the same in a new process that
-    finds the first's cache), each process started as the command line starts."""
+    finds the first's cache), each process started as the command line starts; beside
+    them, in the same run, both with the exported-program store off
+    (``_compile_traced``, ``_compile_cached_traced``: every program traced anew)."""
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
-        cold_first, cold_second = first_and_second(mode, quick, cache)
-        warm_first, warm_second = first_and_second(mode, quick, cache)
-    return [(name, 400, cold_second, "s"), (f"{name}_compile", 400, max(cold_first - cold_second, 0.0), "s"),
-            (f"{name}_compile_cached", 400, max(warm_first - warm_second, 0.0), "s")]
+    rows = []
+    for exported, suffix in ((True, ""), (False, "_traced")):
+        with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
+            cold_first, cold_second = first_and_second(mode, quick, cache, exported=exported)
+            warm_first, warm_second = first_and_second(mode, quick, cache, exported=exported)
+        rows += [(f"{name}_compile{suffix}", 400, max(cold_first - cold_second, 0.0), "s"),
+                 (f"{name}_compile_cached{suffix}", 400, max(warm_first - warm_second, 0.0), "s")]
+        if exported:
+            rows.append((name, 400, cold_second, "s"))
+    return rows
 
 
 def bench_map(quick):

@@ -15,7 +15,10 @@ from pathlib import Path
 
 import jax
 
+from tactile_bb.exported import use_exported_store
+
 ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") disables it
+ENV_EXPORTED = "TACTILE_BB_EXPORTED"  # "off" (or "0") keeps the exported-program store off
 OPT_FLAG = "--xla_backend_optimization_level"
 # Any PJRT plugin (CUDA, ROCm) installs the jax_plugins namespace; TPUs come with libtpu.
 ACCELERATOR_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu")
@@ -52,11 +55,15 @@ def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_sec
     not stored. Returns the folder in use, or None where the cache is off: disabled
     by ``TACTILE_BB_CACHE_DIR=off``, or the folder cannot be written (a warning, never
     an error: the cache only saves time). A cache folder already chosen through JAX's
-    own setting (``JAX_COMPILATION_CACHE_DIR``) is kept."""
+    own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. The exported-program store
+    (``tactile_bb.exported``: programs traced once, not in every process) goes in its
+    ``exported`` subfolder, unless ``TACTILE_BB_EXPORTED=off``."""
     if os.environ.get(ENV_DIR, None) in ("off", "0") or (ENV_DIR in os.environ and not os.environ[ENV_DIR]):
         return None
     if path is None and jax.config.jax_compilation_cache_dir:
-        return Path(jax.config.jax_compilation_cache_dir)
+        folder = Path(jax.config.jax_compilation_cache_dir)
+        _use_store(folder)
+        return folder
     folder = Path(path).expanduser() if path is not None else default_cache_dir()
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -68,4 +75,10 @@ def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_sec
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
+    _use_store(folder)
     return folder
+
+
+def _use_store(cache_folder: Path) -> None:
+    if os.environ.get(ENV_EXPORTED, "").lower() not in ("off", "0"):
+        use_exported_store(cache_folder / "exported")

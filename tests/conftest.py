@@ -41,6 +41,19 @@ def _on_duration(event: str, duration: float, **_) -> None:
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
+@pytest.fixture(autouse=True)
+def _exported_store_stays_off():
+    """A test that runs the command line in this process turns the exported-program
+    store on (``use_compilation_cache``); later tests run traced programs, as any
+    library user does, so a monkeypatched function is traced anew. Command-line
+    subprocesses keep the store (in the suite's cache folder)."""
+    from tactile_bb.exported import exported_store, use_exported_store
+
+    before = exported_store()
+    yield
+    use_exported_store(before)
+
+
 def _cpu_split() -> tuple[float, float]:
     """CPU seconds of this process and of its waited-for children."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)

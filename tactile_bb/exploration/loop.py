@@ -34,11 +34,11 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tactile_bb.exported import exported_jit
 from tactile_bb.exploration.information import FAR, predicted_touches, unseen_areas, whisk_information, world_legs
 from tactile_bb.exploration.occupancy import foveal_cells, leg_present, paper_entropy_change, table_occupancy
 from tactile_bb.inference.fused import FusedProblem, run_fused
@@ -232,7 +232,7 @@ def _nearest(points: jnp.ndarray, centre: jnp.ndarray, count: int):
     return index[..., :count], left_out
 
 
-@eqx.filter_jit
+@exported_jit
 def _corrected_scores(robot: Robot, centre, poses, table_pose, table_active, leg_pose, leg_active, table_size, leg_width,
                       walls, seen, leg_density):
     legs, active = world_legs(table_pose, table_active, leg_pose, leg_active, table_size)
@@ -251,7 +251,7 @@ def _corrected_scores(robot: Robot, centre, poses, table_pose, table_active, leg
     return information, truncated
 
 
-@eqx.filter_jit
+@exported_jit
 def _paper_scores(cells, centres, table_pose, table_active, leg_pose, leg_active, table_size, leg_width, radius):
     occupied = table_occupancy(cells, table_pose, table_active, table_size, leg_width)
     state = leg_present(centres, leg_pose, leg_active, radius)

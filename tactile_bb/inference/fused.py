@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from tactile_bb.exported import exported_jit
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
@@ -699,21 +700,30 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
     return FusedRun(states, labels, samples, stats)
 
 
-run_jit = eqx.filter_jit(_run)
+run_jit = exported_jit(_run, name="run_fused")
 
 
-@eqx.filter_jit
+@exported_jit
 def _refresh_all(problem: FusedProblem, states: FusedState, config: FusedConfig) -> FusedState:
     # Compiled once per shape: a jit of a fresh lambda at every call compiled anew at
     # every round of a run and every update of the incremental map (about 3 s each).
     return jax.vmap(lambda s: refresh(problem, s, config))(states)
 
 
+_init_fused_jit = exported_jit(init_fused)
+
+
 def initial_states(problem: FusedProblem, arena: ArenaBoard, num_rungs: int, num_chains: int,
                    config: FusedConfig) -> FusedState:
     """``num_rungs * num_chains`` chains at ``arena`` (state rows rung-major)."""
-    state = eqx.filter_jit(init_fused)(problem, arena, config)
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_rungs * num_chains,) + x.shape), state)
+    return _broadcast_states(_init_fused_jit(problem, arena, config), num_rungs * num_chains)
+
+
+# The small steps between rounds compiled, one program each: op by op, each leaf's
+# operation compiled on its own in every process (about 2 s of a second map's start).
+_broadcast_states = jax.jit(lambda state, n: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), state),
+                            static_argnums=1)
+_take_rows = jax.jit(lambda states, rows: jax.tree.map(lambda x: x[rows], states))
 
 
 def rung_ordered_states(run: FusedRun) -> FusedState:
@@ -723,14 +733,16 @@ def rung_ordered_states(run: FusedRun) -> FusedState:
     labels = np.asarray(run.state_of_rung)
     R, C = labels.shape
     rows = (labels * C + np.arange(C)[None]).reshape(-1)
-    return jax.tree.map(lambda x: x[rows], run.states)
+    return _take_rows(run.states, jnp.asarray(rows))
 
 
 def concatenate_runs(first: FusedRun, second: FusedRun) -> FusedRun:
     """One run from ``first`` and its continuation ``second`` (started from
-    ``rung_ordered_states(first)``): samples end to end, counts summed."""
-    samples = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 0), first.samples, second.samples)
-    stats = jax.tree.map(lambda a, b: a + b, first.stats, second.stats)
+    ``rung_ordered_states(first)``): samples end to end, counts summed, as NumPy
+    arrays (on the device every round's new length would compile a program anew)."""
+    samples = jax.tree.map(lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)], 0), first.samples,
+                           second.samples)
+    stats = jax.tree.map(lambda a, b: np.asarray(a) + np.asarray(b), first.stats, second.stats)
     return FusedRun(second.states, second.state_of_rung, samples, stats)
 
 
@@ -746,7 +758,8 @@ def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladd
     alone). The blocks take the same moves; their floats may differ from the whole
     run's in the last bits (another batch width, another order of summation)."""
     ladder = jnp.asarray(ladder)
-    if ladder.ndim != 1 or ladder.shape[0] < 1 or not bool(jnp.all((ladder > 0) & (ladder <= 1))):
+    host = np.asarray(ladder)
+    if host.ndim != 1 or host.shape[0] < 1 or not np.all((host > 0) & (host <= 1)):
         raise ValueError("ladder must be a non-empty 1-D array of inverse temperatures in (0, 1]")
     n = states.log_joint.shape[0]
     if n % ladder.shape[0]:

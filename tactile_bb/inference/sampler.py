@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, Key, PRNGKeyArray
 
+from tactile_bb.exported import exported_jit
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
 from tactile_bb.inference.diagnostics import acceptance_rates
@@ -197,10 +198,10 @@ def schedule_bucket(num_steps: int) -> int:
     return 1 << max(10, (int(num_steps) - 1).bit_length())
 
 
-anneal_jit = eqx.filter_jit(_anneal)
+anneal_jit = exported_jit(_anneal, name="anneal")
 
 
-@eqx.filter_jit
+@exported_jit
 def anneal_many_jit(keys, params, shapelets, domains, board, schedule, num_chains: int, config, record_trace: bool = False):
     """``_anneal`` vmapped over a batch of independent problems (poses, seeds)."""
     def one(k, sh, dom, move_key):
@@ -313,9 +314,9 @@ def _tempered(key, problem, board, ladder, num_chains: int, num_steps: int, swap
     return _tempered_result(problem, carry, infos, energies)
 
 
-_tempered_start = eqx.filter_jit(_start_carry)
-_tempered_segment = eqx.filter_jit(_segment_steps)  # one compiled program for every segment of a length
-_tempered_result_jit = eqx.filter_jit(_tempered_result)
+_tempered_start = exported_jit(_start_carry, name="tempered_start")
+_tempered_segment = exported_jit(_segment_steps, name="tempered_segment")  # one compiled program for every segment of a length
+_tempered_result_jit = exported_jit(_tempered_result, name="tempered_result")
 # Every leaf of a segment's records written into the run's, at the segment's first step.
 _place_records = jax.jit(lambda full, part, at: jax.tree.map(
     lambda f, p: jax.lax.dynamic_update_slice_in_dim(f, p, at, 0), full, part))
@@ -353,7 +354,7 @@ def _checkpointed_tempering(key, problem, board, ladder, num_chains: int, num_st
     return _tempered_result_jit(problem, carry, *records)
 
 
-tempered_jit = eqx.filter_jit(_tempered)
+tempered_jit = exported_jit(_tempered, name="tempered")
 
 
 def anneal_many(keys: Key[Array, " B"], params, shapelets, domains: Float[Array, "B 4"], board: Board,

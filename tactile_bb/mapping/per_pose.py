@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from tactile_bb.exported import exported_jit
 from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
 from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, canonical_board, log_joint
 from tactile_bb.params import ModelParams
@@ -103,10 +104,11 @@ class MappingResult:
 
 # The small steps around the sampler run compiled, one program each: op by op, each of
 # their dozens of operations would be compiled on its own at a first run.
-_noisy_jit = jax.jit(noisy_shapelets)
+_noisy_jit = exported_jit(noisy_shapelets, static_argnums=())
+_contacts_jit = exported_jit(whisker_contacts, static_argnums=(0,))
 
 
-@jax.jit
+@exported_jit(static_argnums=())
 def _queues_and_domains(xy, theta, mask, margin, sigma=None):
     dtype = jnp.zeros(()).dtype
     shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.zeros(theta.shape, dtype),
@@ -114,7 +116,7 @@ def _queues_and_domains(xy, theta, mask, margin, sigma=None):
     return shapelets, jax.vmap(lambda s: domain_around(s, margin))(shapelets)
 
 
-@jax.jit
+@exported_jit(static_argnums=())
 def _best_boards(states) -> Board:
     """Each problem's MAP board over its chains."""
     best = jnp.argmax(states.map_log_joint, -1)
@@ -129,7 +131,7 @@ def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, ro
     classifiers, each with its own spreads ``sigma [P, W, 2]`` (dm, rad)."""
     legs = jnp.asarray(arena.leg_poses())
     walls = jnp.asarray(np.asarray(arena.walls, float))
-    contacts = jax.jit(whisker_contacts, static_argnums=0)(robot, jnp.asarray(poses), legs,
+    contacts = _contacts_jit(robot, jnp.asarray(poses), legs,
                                                            jnp.asarray(arena.leg_widths(), legs.dtype), walls)
     if sensor is None:
         xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
@@ -192,8 +194,8 @@ def polish_tables(params: ModelParams, boards: Board, shapelets: Shapelets, max_
 
 
 # The polish moves headings freely; the board's copy is the canonical one.
-_polish_jit = jax.jit(lambda params, boards, shapelets, max_steps: canonical_board(
-    polish_tables(params, boards, shapelets, max_steps=max_steps)), static_argnums=3)
+_polish_jit = exported_jit(lambda params, boards, shapelets, max_steps: canonical_board(
+    polish_tables(params, boards, shapelets, max_steps=max_steps)), name="polish", static_argnums=(3,))
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),

@@ -1,0 +1,252 @@
+"""Programs traced once: the big programs' StableHLO kept on disk (``jax.export``), so
+that a later process skips tracing and lowering them.
+
+JAX's persistent compilation cache keys a program by its lowered form, so every
+process still traces and lowers a program before the cache can answer: on a 2-core
+CPU, 16 s of a second ``tactile-bb map``'s 23 s of compiling. ``exported_jit(fn)`` is
+``eqx.filter_jit(fn)`` (arrays traced, everything else static) until a store is
+chosen (``use_exported_store``; the command line and benchmarks choose one beside the
+compilation cache). Then each call is looked up by everything that determines its
+program:
+
+- the function (module and name) and the package's own source (a digest of every
+  ``.py`` file of ``tactile_bb``), so an edit never reuses a stale program;
+- the versions of Python and of the libraries a trace runs through (JAX, jaxlib,
+  NumPy, Equinox, Optimistix, Lineax) and JAX's flags that change a trace;
+- the static arguments (pickled, so every field counts), the arrays' tree, shapes,
+  dtypes, weak types and shardings, and the devices.
+
+A match runs the stored program (``jax.export.deserialize`` and ``Exported.call``,
+whose compiled form the compilation cache holds); a miss traces, exports and stores it,
+and runs it the same way, so a first and a later run execute the same program. The
+store only ever saves time: an entry that cannot be read is replaced, a function that
+cannot be exported (a host callback, a static argument that cannot be pickled) runs
+as ``eqx.filter_jit`` would, and the store keeps at most ``max_bytes`` (the entries
+used least recently go first).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import platform
+import warnings
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+from tactile_bb.files import atomic_write
+
+SUFFIX = ".jaxexport"
+DEFAULT_MAX_BYTES = 512 * 2**20
+# Libraries whose Python code runs while a program is traced.
+TRACED_LIBRARIES = ("jax", "jaxlib", "numpy", "equinox", "optimistix", "lineax")
+# JAX settings that change what a trace produces.
+TRACE_FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
+               "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
+
+_store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES}
+
+
+def use_exported_store(folder: str | os.PathLike | None, max_bytes: int = DEFAULT_MAX_BYTES) -> Path | None:
+    """Keep exported programs under ``folder`` (``None`` turns the store off). Returns
+    the folder in use, or None where it is off or cannot be written (a warning)."""
+    if max_bytes <= 0:
+        raise ValueError(f"max_bytes must be positive, got {max_bytes}")
+    if folder is None:
+        _store["folder"] = None
+        return None
+    path = Path(folder).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        warnings.warn(f"exported-program store off: cannot write {path} ({err.strerror or err})", stacklevel=2)
+        _store["folder"] = None
+        return None
+    _store.update(folder=path, max_bytes=int(max_bytes))
+    return path
+
+
+def exported_store() -> Path | None:
+    """The folder exported programs are kept in, or None where the store is off."""
+    return _store["folder"]
+
+
+@functools.cache
+def source_digest() -> str:
+    """SHA-256 of the package's source files, the interpreter and the traced libraries'
+    versions: a program exported under another digest is never used."""
+    digest = hashlib.sha256(f"python {platform.python_version()}\n".encode())
+    for name in TRACED_LIBRARIES:
+        try:
+            digest.update(f"{name} {metadata.version(name)}\n".encode())
+        except metadata.PackageNotFoundError:
+            digest.update(f"{name} absent\n".encode())
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def _sharding_key(x) -> tuple:
+    sharding = getattr(x, "sharding", None)
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        return ("named", tuple(sharding.mesh.shape.items()), str(sharding.spec))
+    if sharding is None or isinstance(sharding, jax.sharding.SingleDeviceSharding):
+        return ("single",)
+    return (type(sharding).__name__, str(sharding))
+
+
+def _leaf_key(x) -> tuple:
+    aval = jax.typeof(x)
+    return (tuple(aval.shape), str(aval.dtype), bool(getattr(aval, "weak_type", False)), _sharding_key(x))
+
+
+def _environment_key() -> tuple:
+    devices = jax.devices()
+    return (tuple((flag, str(getattr(jax.config, flag, None))) for flag in TRACE_FLAGS),
+            devices[0].platform, devices[0].device_kind, len(devices), jax.process_count())
+
+
+def _evict(folder: Path, max_bytes: int) -> None:
+    entries = []
+    for path in folder.glob(f"*{SUFFIX}"):
+        try:
+            entries.append((path.stat().st_mtime, path.stat().st_size, path))
+        except FileNotFoundError:  # another process evicted it
+            pass
+    total = sum(size for _, size, _ in entries)
+    for _, size, path in sorted(entries):
+        if total <= max_bytes:
+            break
+        path.unlink(missing_ok=True)
+        total -= size
+
+
+class _Program(NamedTuple):
+    call: Callable  # the flat arrays in, the flat array outputs out
+    out_treedef: Any
+    out_static: Any
+
+
+class ExportedJit:
+    """``eqx.filter_jit(fn)`` whose programs are kept in the exported-program store;
+    see the module docstring."""
+
+    def __init__(self, fn: Callable, name: str | None = None, static_argnums: tuple[int, ...] | None = None):
+        functools.update_wrapper(self, fn)
+        self._fn = fn
+        self._name = name or fn.__name__
+        self._static_argnums = None if static_argnums is None else tuple(static_argnums)
+        self._jit = eqx.filter_jit(fn) if static_argnums is None else jax.jit(fn, static_argnums=static_argnums)
+        self._programs: dict[Any, _Program | None] = {}  # None: this signature runs as filter_jit
+
+    def __call__(self, *args, **kwargs):
+        folder = _store["folder"]
+        if folder is None:
+            return self._jit(*args, **kwargs)
+        dynamic, static = self._partition(args, kwargs)
+        leaves, treedef = jax.tree.flatten(dynamic)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another trace: inlined there
+            return self._jit(*args, **kwargs)
+        static_leaves, static_treedef = jax.tree.flatten(static)
+        signature = (treedef, static_treedef, tuple(static_leaves), tuple(_leaf_key(x) for x in leaves),
+                     _environment_key(), folder)
+        if signature not in self._programs:
+            self._programs[signature] = self._load_or_export(folder, leaves, treedef, static, signature)
+        program = self._programs[signature]
+        if program is None:
+            return self._jit(*args, **kwargs)
+        out = program.call(*leaves)
+        return eqx.combine(jax.tree.unflatten(program.out_treedef, out), program.out_static)
+
+    def _partition(self, args, kwargs):
+        """(dynamic, static) halves of the arguments, as ``eqx.filter_jit`` splits them or,
+        with ``static_argnums``, as ``jax.jit`` does (every other leaf traced, a Python
+        number as a weakly typed array)."""
+        if self._static_argnums is None:
+            return eqx.partition((args, kwargs), eqx.is_array)
+        if kwargs:
+            raise TypeError(f"{self._name}: keyword arguments are not supported with static_argnums")
+        static_at = {i % len(args) for i in self._static_argnums}
+        dynamic = tuple(None if i in static_at else jax.tree.map(jax.numpy.asarray, a) for i, a in enumerate(args))
+        static = tuple(a if i in static_at else jax.tree.map(lambda _: None, a) for i, a in enumerate(args))
+        return (dynamic, {}), (static, {})
+
+    def _path(self, folder: Path, treedef, static, signature) -> Path | None:
+        try:
+            described = pickle.dumps((self._fn.__module__, self._fn.__qualname__, treedef, static, signature[3:5]),
+                                     protocol=4)
+        except Exception:  # noqa: BLE001 (a static argument that cannot be pickled has no stable key)
+            return None
+        digest = hashlib.sha256(source_digest().encode() + described).hexdigest()
+        stem = "".join(c if c.isalnum() or c == "_" else "_" for c in self._name)
+        return folder / f"{stem}-{digest[:40]}{SUFFIX}"
+
+    def _load_or_export(self, folder: Path, leaves, treedef, static, signature) -> _Program | None:
+        path = self._path(folder, treedef, static, signature)
+        if path is None:
+            return None
+        if path.exists():
+            try:
+                entry = pickle.loads(path.read_bytes())
+                exported = jax.export.deserialize(bytearray(entry["exported"]))
+                os.utime(path)  # recently used: evicted last
+                return _Program(self._caller(exported), jax.tree.structure(entry["out_skeleton"]), entry["out_static"])
+            except Exception as err:  # noqa: BLE001 (a damaged or foreign entry is replaced, never fatal)
+                warnings.warn(f"exported program {path.name} unreadable ({type(err).__name__}); exporting anew",
+                              stacklevel=3)
+                path.unlink(missing_ok=True)
+        held = {}
+
+        def flat(*flat_leaves):
+            args, kwargs = eqx.combine(jax.tree.unflatten(treedef, flat_leaves), static)
+            out_dynamic, out_static = eqx.partition(self._fn(*args, **kwargs), eqx.is_array)
+            out_leaves, held["out_treedef"] = jax.tree.flatten(out_dynamic)
+            held["out_static"] = out_static
+            return out_leaves
+
+        flat.__name__ = flat.__qualname__ = self._name
+        try:
+            exported = jax.export.export(jax.jit(flat))(*leaves)
+            # A tree's structure is kept as a skeleton (its leaves zeros): a pickled treedef
+            # of Equinox modules unpickles with sentinels Equinox no longer recognises.
+            skeleton = jax.tree.unflatten(held["out_treedef"], [0] * held["out_treedef"].num_leaves)
+            blob = pickle.dumps({"exported": bytes(exported.serialize()), "out_skeleton": skeleton,
+                                 "out_static": held["out_static"]}, protocol=4)
+        except Exception as err:  # noqa: BLE001 (what cannot be exported still runs, compiled as before)
+            warnings.warn(f"{self._name}: not kept in the exported-program store ({type(err).__name__}: {err})",
+                          stacklevel=3)
+            return None
+        atomic_write(path, lambda f: f.write(blob), binary=True)
+        _evict(folder, _store["max_bytes"])
+        return _Program(self._caller(exported), held["out_treedef"], held["out_static"])
+
+    def _caller(self, exported) -> Callable:
+        def call(*flat_leaves):
+            return exported.call(*flat_leaves)
+
+        call.__name__ = call.__qualname__ = self._name  # JAX's logs and timings name the program
+        return jax.jit(call)
+
+    def lower(self, *args, **kwargs):
+        """``eqx.filter_jit``'s lowering (the program as traced here, store or not)."""
+        return self._jit.lower(*args, **kwargs)
+
+
+def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_argnums: tuple[int, ...] | None = None):
+    """``ExportedJit(fn)``; as a decorator with or without arguments. ``name`` starts
+    the store's file names; ``static_argnums`` gives ``jax.jit``'s treatment of the
+    arguments instead of ``eqx.filter_jit``'s (a port of a ``jax.jit`` function keeps
+    what it traced, so its results do not change)."""
+    if fn is None:
+        return lambda f: ExportedJit(f, name, static_argnums)
+    return ExportedJit(fn, name, static_argnums)
+
+
+__all__ = ["ExportedJit", "exported_jit", "exported_store", "source_digest", "use_exported_store"]
