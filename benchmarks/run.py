@@ -336,16 +336,14 @@ def compile_rows(name: str, mode: str, quick: bool):
     (``_compile_traced``, ``_compile_cached_traced``: every program traced anew)."""
     import tempfile
 
-    rows = []
     for exported, suffix in ((True, ""), (False, "_traced")):
         with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
             cold_first, cold_second = first_and_second(mode, quick, cache, exported=exported)
             warm_first, warm_second = first_and_second(mode, quick, cache, exported=exported)
-        rows += [(f"{name}_compile{suffix}", 400, max(cold_first - cold_second, 0.0), "s"),
-                 (f"{name}_compile_cached{suffix}", 400, max(warm_first - warm_second, 0.0), "s")]
+        yield from [(f"{name}_compile{suffix}", 400, max(cold_first - cold_second, 0.0), "s"),
+                    (f"{name}_compile_cached{suffix}", 400, max(warm_first - warm_second, 0.0), "s")]
         if exported:
-            rows.append((name, 400, cold_second, "s"))
-    return rows
+            yield (name, 400, cold_second, "s")
 
 
 def bench_map(quick):
@@ -357,7 +355,7 @@ def bench_map(quick):
 
     from tactile_bb.compilation import OPT_FLAG
 
-    rows = compile_rows("map_400_poses", "paper", quick)
+    rows = list(compile_rows("map_400_poses", "paper", quick))
     if jax.devices()[0].platform == "cpu":
         with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache:
             first, second = first_and_second("paper", quick, cache, f"{OPT_FLAG}=2")
@@ -404,7 +402,8 @@ def bench_compile(quick):
 def bench_fused_map(quick):
     """The fused map of the paper arena, 400 poses: the default run (seed 1, after a
     first that compiled), then one round's second run and a first run's compilation
-    with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs)."""
+    with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs). Rows
+    are yielded as they are measured, so a run cut short keeps the first ones."""
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.sim.arena import paper_arena
 
@@ -413,8 +412,9 @@ def bench_fused_map(quick):
     start = time.perf_counter()
     result = run_fused_mapping(paper_arena(), "realistic", 1, settings)
     default = time.perf_counter() - start
-    rows = [("map_fused_400_poses", 400, default, "s"), ("map_fused_400_poses_rounds", 400, result.diagnostics["rounds"], "rounds"),
-            ("map_fused_400_poses_f1", 400, result.metrics["f1"], "F1")]
+    yield from [("map_fused_400_poses", 400, default, "s"),
+                ("map_fused_400_poses_rounds", 400, result.diagnostics["rounds"], "rounds"),
+                ("map_fused_400_poses_f1", 400, result.metrics["f1"], "F1")]
     if jax.devices()[0].platform != "cpu":
         # An accelerator waits on each step's latency, not its work: 8x the ladders for
         # a fifth of the steps per round (a candidate default there; its F1 beside it).
@@ -422,12 +422,12 @@ def bench_fused_map(quick):
         run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(wide, max_rounds=1))
         start = time.perf_counter()
         result = run_fused_mapping(paper_arena(), "realistic", 1, wide)
-        rows += [("map_fused_400_poses_wide", 400, time.perf_counter() - start, "s"),
-                 ("map_fused_400_poses_wide_rounds", 400, result.diagnostics["rounds"], "rounds"),
-                 ("map_fused_400_poses_wide_f1", 400, result.metrics["f1"], "F1")]
-    return rows + [
-        (name.replace("map_fused_400_poses", "map_fused_400_poses_one_round") if name == "map_fused_400_poses" else name,
-         batch, value, unit) for name, batch, value, unit in compile_rows("map_fused_400_poses", "fused", quick)]
+        yield from [("map_fused_400_poses_wide", 400, time.perf_counter() - start, "s"),
+                    ("map_fused_400_poses_wide_rounds", 400, result.diagnostics["rounds"], "rounds"),
+                    ("map_fused_400_poses_wide_f1", 400, result.metrics["f1"], "F1")]
+    for name, batch, value, unit in compile_rows("map_fused_400_poses", "fused", quick):
+        yield (name.replace("map_fused_400_poses", "map_fused_400_poses_one_round") if name == "map_fused_400_poses"
+               else name, batch, value, unit)
 
 
 def bench_fused_moves(quick):

@@ -152,7 +152,9 @@ class ExportedJit:
             return self._jit(*args, **kwargs)
         dynamic, static = self._partition(args, kwargs)
         leaves, treedef = jax.tree.flatten(dynamic)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another trace: inlined there
+        # Inside another trace the function is inlined there; an array spread over the
+        # processes of a job has no one process's program to keep.
+        if any(isinstance(x, jax.core.Tracer) or not getattr(x, "is_fully_addressable", True) for x in leaves):
             return self._jit(*args, **kwargs)
         static_leaves, static_treedef = jax.tree.flatten(static)
         signature = (treedef, static_treedef, tuple(static_leaves), tuple(_leaf_key(x) for x in leaves),
