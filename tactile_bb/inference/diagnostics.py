@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -30,8 +31,10 @@ def ess(draws) -> float:
 
 def rhat(draws) -> float:
     """Rank-normalised split R-hat of scalar ``draws`` shaped ``[chains, steps]``: 1.0
-    when every draw agrees, infinite when each chain is flat at its own value (no
-    within-chain spread; ArviZ would divide by zero)."""
+    when every draw agrees, infinite when the draws differ but some split of them has
+    no within-chain spread (each chain, or each half-chain, flat at its own value;
+    bulk or folded): ArviZ would divide zero by zero and answer NaN, which a stop
+    rule reading ``rhat > target`` would take for mixed."""
     import arviz as az
 
     draws = np.asarray(draws, dtype=float)
@@ -41,7 +44,11 @@ def rhat(draws) -> float:
         return 1.0
     if np.all(draws == draws[:, :1]):
         return float("inf")
-    return float(az.rhat(az.convert_to_dataset({"x": draws}))["x"].item())
+    with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+        warnings.filterwarnings("ignore", "invalid value encountered", RuntimeWarning)
+        warnings.filterwarnings("ignore", "More chains", UserWarning)
+        value = float(az.rhat(az.convert_to_dataset({"x": draws}))["x"].item())
+    return float("inf") if math.isnan(value) else value
 
 
 def run_diagnostics(result, burn_in: float = 0.5) -> dict[str, dict[str, float]]:
