@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
+
 from tactile_bb.files import atomic_write
 
 SUFFIX = ".jaxexport"

@@ -29,8 +29,9 @@ def test_a_nan_from_arviz_is_read_as_not_mixed(monkeypatch):
 
 
 def test_mixed_chains_give_about_one():
-    # 4 x 400 independent draws: split R-hat spreads about 0.005 around 1, so 0.02 is 4 sd (fixed seed).
-    assert rhat(np.random.default_rng(0).normal(size=(4, 400))) == pytest.approx(1.0, abs=0.02)
+    # 4 x 400 independent draws: over seeds 0-299 the split R-hat had mean 1.0007 and sd
+    # 0.0013; 0.007 is 5 sd (a false failure about once in a million seeds; seed fixed).
+    assert rhat(np.random.default_rng(0).normal(size=(4, 400))) == pytest.approx(1.0, abs=0.007)
 
 
 def test_draws_must_be_chains_by_steps():

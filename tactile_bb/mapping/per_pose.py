@@ -131,8 +131,7 @@ def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, ro
     classifiers, each with its own spreads ``sigma [P, W, 2]`` (dm, rad)."""
     legs = jnp.asarray(arena.leg_poses())
     walls = jnp.asarray(np.asarray(arena.walls, float))
-    contacts = _contacts_jit(robot, jnp.asarray(poses), legs,
-                                                           jnp.asarray(arena.leg_widths(), legs.dtype), walls)
+    contacts = _contacts_jit(robot, jnp.asarray(poses), legs, jnp.asarray(arena.leg_widths(), legs.dtype), walls)
     if sensor is None:
         xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
         sigma = None
