@@ -632,17 +632,25 @@ def bench_physics(quick):
     yield (f"physics_c_steps_{os.cpu_count()}cores", batch, batch * steps / elapsed, "steps/s")
     if jax.devices()[0].platform == "cpu":
         return  # MJX on a CPU is orders of magnitude slower than the C engine
+    import importlib.util
+
+    from tactile_bb.sim.physics import check_overflow
+
     for impl in ("jax", "warp"):
-        try:
-            fn = mjx_rollout_fn(spec, POLE, impl=impl)
-        except Exception as err:  # the Warp implementation needs the mujoco-warp package
-            print(f"physics_mjx_steps[{impl}]: not run ({type(err).__name__}: {err})", flush=True)
+        if impl == "warp" and importlib.util.find_spec("warp") is None:
+            print("physics_mjx_steps_warp: not run (the Warp implementation needs warp-lang: "
+                  "pip install -e '.[gpu]')", flush=True)
             continue
         for n in ([1024] if quick else [1024, 8192, 32768]):
-            p, q = physics_inputs(n, steps)
-            p, q = jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32)
-            t = timed(fn, p, q, repeats=2, min_time=0.0)
+            p, q = (jnp.asarray(x, jnp.float32) for x in physics_inputs(n, steps))
+            start = time.perf_counter()
+            fn = mjx_rollout_fn(spec, POLE, impl, n if impl == "warp" else None)
+            _, overflow = jax.block_until_ready(fn(p, q))
+            first = time.perf_counter() - start
+            check_overflow(overflow, impl)  # a dropped contact makes the rate meaningless: fail instead
+            t = timed(lambda: check_overflow(jax.block_until_ready(fn(p, q))[1], impl), repeats=2, min_time=0.0)
             yield (f"physics_mjx_steps_{impl}", n, n * steps / t, "steps/s")
+            yield (f"physics_mjx_compile_{impl}", n, first - t, "s")
 
 
 BENCHES = {

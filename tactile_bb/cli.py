@@ -378,7 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("physics-dataset", help="simulate whisker strain datasets (MuJoCo)")
     p.add_argument("--kind", choices=("radial", "orientation"), required=True)
-    p.add_argument("--backend", choices=("c", "mjx"), default="c")
+    p.add_argument("--backend", choices=("c", "mjx", "auto"), default="c",
+                   help="whisker physics: the C engine, MJX (Warp on a GPU with warp-lang, else JAX), or auto "
+                        "(MJX on a GPU, C otherwise)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--repeats", type=int, default=0, help="runs per point or angle (default: the paper's)")
     p.add_argument("--out", required=True)

@@ -61,8 +61,11 @@ class PhysicalSensorSettings:
     edge_deg: float = 2.0  # readings this close to either end of ANGLE_RANGE carry no orientation
     noise_counts: float = 3.0
     behaviour: BodyWhisk = BodyWhisk()
+    backend: str = "auto"  # whisker physics: MJX on a GPU, the C engine otherwise (see sim.physics.rollout)
 
     def __post_init__(self):
+        if self.backend not in ("c", "mjx", "auto"):
+            raise ValueError(f"PhysicalSensorSettings.backend must be 'c', 'mjx' or 'auto', got {self.backend!r}")
         for name in ("radial_step_mm", "radial_span_mm", "orientation_step_deg", "angle_bin_deg", "edge_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PhysicalSensorSettings.{name} must be positive, got {getattr(self, name)}")
@@ -124,8 +127,8 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
               robot: PhysicalRobot = PhysicalRobot.six_whiskers(), spec: WhiskerSpec = WhiskerSpec()) -> PhysicalSensor:
     """Simulate the calibration datasets on ``robot`` and fit both classifiers."""
     distances = tuple(np.arange(0.0, settings.radial_span_mm + 1e-9, settings.radial_step_mm))
-    radial = radial_dataset(seed, spec, robot, distances, settings.radial_repeats, noise_counts=settings.noise_counts,
-                            rate_range=RATE_RANGE)
+    radial = radial_dataset(seed, spec, robot, distances, settings.radial_repeats, backend=settings.backend,
+                            noise_counts=settings.noise_counts, rate_range=RATE_RANGE)
     design, target, whisker = _radial_design(radial["counts"], spec), radial["distance_from_tip_mm"], radial["whisker"]
     errors = cross_validated_errors(design, target, whisker, num_folds=settings.radial_repeats, seed=seed)
     groups = np.arange(robot.num_whiskers)
@@ -135,7 +138,7 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
     if not bool(np.all(fit.ok)):
         raise ValueError("the radial calibration fit failed")
     angles = tuple(np.arange(ANGLE_RANGE[0], ANGLE_RANGE[1] + 1e-9, settings.orientation_step_deg))
-    walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats,
+    walls = orientation_dataset(seed + 1, spec, robot, angles, settings.orientation_repeats, backend=settings.backend,
                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     windows = np.asarray(prepare_windows(walls["counts"], walls["onset"], FULL_SCALE_RAD, spec.sample_rate))
     contact = walls["onset"] >= 0  # a run that touched nothing holds no signature of its angle
@@ -144,8 +147,8 @@ def calibrate(seed: int = 0, settings: PhysicalSensorSettings = PhysicalSensorSe
     model = fit_angle_posterior(windows[contact], walls["angle_deg"][contact], range_deg=ANGLE_RANGE)
     # Contacts meet walls at any angle: validate half-way between the calibration angles too.
     between = tuple(np.asarray(angles[:-1]) + settings.orientation_step_deg / 2)
-    checks = orientation_dataset(seed + 2, spec, robot, between, 1, noise_counts=settings.noise_counts,
-                                 behaviour=settings.behaviour)
+    checks = orientation_dataset(seed + 2, spec, robot, between, 1, backend=settings.backend,
+                                 noise_counts=settings.noise_counts, behaviour=settings.behaviour)
     check_windows = prepare_windows(checks["counts"], checks["onset"], FULL_SCALE_RAD, spec.sample_rate)
     touched = checks["onset"] >= 0
     reading, spread = predict_angle_posterior(model, check_windows)
@@ -189,7 +192,8 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
         arc = np.clip(spec.follicle_length + 0.1 * radial[rows, w], spec.follicle_length + 1e-3, spec.total_length - 1e-3)
         rates = rng.uniform(*RATE_RANGE, size=rows.size)
         one = PhysicalRobot(sensor.robot.radius, (sensor.robot.mount_angles[w],), sensor.robot.pitch)
-        rec = sweep_runs(spec, one, 0, arc, rates, rng=rng, noise_counts=sensor.settings.noise_counts)
+        rec = sweep_runs(spec, one, 0, arc, rates, backend=sensor.settings.backend, rng=rng,
+                         noise_counts=sensor.settings.noise_counts)
         from_tip = _radial_design(rec.counts[:, 0], spec) @ sensor.radial_coef[w]
         radial_out[rows, w] = np.clip(free_mm - from_tip, 0.0, free_mm) / 100.0
     # Orientation: the wall angle to the robot's heading, simulated once per bin.
@@ -204,7 +208,7 @@ def physical_reports(rng: np.random.Generator, sensor: PhysicalSensor, touched, 
         obstacles = np.array([wall_pose(math.radians(a), reach + 0.03) for a in unique])
         speeds = rng.uniform(0.08, 0.12, size=len(unique))
         rec = body_whisk_runs(spec, sensor.robot, sensor.settings.behaviour, np.zeros((len(unique), 3)), obstacles,
-                              speeds, WALL, "c", rng, sensor.settings.noise_counts)
+                              speeds, WALL, sensor.settings.backend, rng, sensor.settings.noise_counts)
         counts = read_sensor(rng, rec.deflection[which], noise_counts=sensor.settings.noise_counts)
         windows = prepare_windows(counts, rec.onset[which], FULL_SCALE_RAD, spec.sample_rate)
         model = sensor.orientation_model

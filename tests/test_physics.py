@@ -1,4 +1,4 @@
-"""Whisker physics against beam theory, with the C engine; one tiny MJX agreement check."""
+"""Whisker physics against beam theory, with the C engine; MJX (JAX and Warp) against it."""
 
 import math
 
@@ -8,7 +8,8 @@ import pytest
 
 from tactile_bb.sim.behaviours import BodyWhisk, PhysicalRobot, base_path, body_whisk_runs, sweep_runs
 from tactile_bb.sim.datasets import load_dataset, radial_dataset, save_dataset, wall_pose
-from tactile_bb.sim.physics import ADC_BITS, planar_quat, read_sensor, rollout, rollout_c
+from tactile_bb.sim.physics import (ADC_BITS, PhysicsOverflowError, WarpCapacity, check_overflow, planar_quat,
+                                    read_sensor, rollout, rollout_c, rollout_mjx, warp_capacity)
 from tactile_bb.sim.whisker import POLE, WALL, Obstacle, WhiskerSpec, beam_tip_deflection, whisker_model
 
 SPEC = WhiskerSpec()
@@ -121,22 +122,77 @@ def test_radial_dataset_round_trips_with_metadata(tmp_path):
     assert back["metadata"]["arrays"]["counts"] == list(data["counts"].shape)
 
 
+def _press(steps=80):
+    """A post pressed across the whisker: ``(pos [1, steps, 3], quat [1, steps, 4])``."""
+    y = np.linspace(0.004, -0.002, steps)
+    return np.stack([np.full(steps, 0.1), y, np.zeros(steps)], -1)[None], planar_quat(np.zeros((1, steps)))
+
+
 @pytest.mark.gpu
 @pytest.mark.timeout(600)
-def test_mjx_agrees_with_the_c_engine_on_a_short_contact():
+@pytest.mark.parametrize("impl", ["jax", "warp"])
+def test_mjx_agrees_with_the_c_engine_on_a_short_contact(impl):
     """40 samples (80 steps) of a post pressed across the whisker: the same contact, and
-    base deflection within 2% of its peak (MJX's solver stops at a tolerance).
+    base deflection within 2% of its peak (MJX's solver stops at a tolerance), for both
+    of MJX's implementations, with no Warp overflow (``rollout_mjx`` raises on one).
 
     Marked ``gpu``: on the 2-core CPU the compiled ``mjx.step`` of this model compiled
-    in 23 s and then never returned (every thread asleep), so it runs where MJX is used."""
+    in 23 s and then never returned (every thread asleep), so it runs where MJX is used.
+    (Warp's CPU device does run it, in about 40 s of kernel builds.)"""
     pytest.importorskip("mujoco.mjx")
-    steps = 80
-    y = np.linspace(0.004, -0.002, steps)
-    pos = np.stack([np.full(steps, 0.1), y, np.zeros(steps)], -1)[None]
-    quat = planar_quat(np.zeros((1, steps)))
+    if impl == "warp":
+        pytest.importorskip("warp")
+    pos, quat = _press()
     c = rollout(SPEC, pos, quat, POLE, backend="c")
-    m = rollout(SPEC, pos, quat, POLE, backend="mjx")
-    assert c.shape == m.shape == (1, steps // SPEC.substeps, 2)
+    m = rollout_mjx(SPEC, pos, quat, POLE, impl=impl)
+    assert c.shape == m.shape == (1, pos.shape[1] // SPEC.substeps, 2)
     peak = np.abs(c).max()
     assert peak > 1e-3  # the post did bend the whisker
     np.testing.assert_allclose(m, c, atol=0.02 * peak)
+
+
+@pytest.mark.gpu
+@pytest.mark.timeout(600)
+def test_an_undersized_warp_buffer_is_an_error_not_a_log_line():
+    """Three worlds given room for two contacts in all: the broadphase drops some, and
+    the rollout says so."""
+    pytest.importorskip("warp")
+    import jax.numpy as jnp
+
+    from tactile_bb.sim import physics
+
+    pos, quat = (np.repeat(x, 3, 0) for x in _press(40))
+    fn = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)
+    _, overflow = fn(jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32))
+    check_overflow(overflow, "warp")  # the rule's buffers: no overflow
+    small = WarpCapacity(contacts_per_world=1, njmax=80, runs=2)  # naconmax 2 for three worlds
+    original = physics.warp_capacity
+    physics.warp_capacity = lambda model, runs: small
+    try:
+        physics.mjx_rollout_fn.cache_clear()
+        fn = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)
+        _, overflow = fn(jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32))
+    finally:
+        physics.warp_capacity = original
+        physics.mjx_rollout_fn.cache_clear()
+    with pytest.raises(PhysicsOverflowError, match="broadphase"):
+        check_overflow(overflow, "warp")
+
+
+def test_warp_capacity_counts_every_pair_at_its_most_contacts():
+    """The whisker model: ten explicit segment/obstacle pairs, capsule against capsule (a
+    post) or box (a wall), two contacts each at most, four pyramidal rows per contact."""
+    for obstacle in (POLE, WALL):
+        capacity = warp_capacity(whisker_model(SPEC, obstacle), 100)
+        assert (capacity.contacts_per_world, capacity.njmax, capacity.naconmax) == (20, 80, 2000)
+    # A free box on a plane, no explicit pairs: one filtered pair, up to four contacts.
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="plane" size="1 1 .1"/><body><freejoint/>'
+        '<geom type="box" size=".1 .1 .1" condim="4"/></body></worldbody></mujoco>')
+    capacity = warp_capacity(model, 3)
+    assert (capacity.contacts_per_world, capacity.njmax, capacity.naconmax) == (4, 24, 12)
+    with pytest.raises(ValueError, match="runs"):
+        warp_capacity(model, 0)
+    with pytest.raises(PhysicsOverflowError, match="nefc .* in 1 of 3 runs"):
+        check_overflow(np.array([0, 1, 1 << 9]), "warp")  # bit 9, the solver's iteration limit, is no overflow
+    check_overflow(np.array([1 << 9, 1 << 10, 0]), "warp")
