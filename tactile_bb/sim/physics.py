@@ -196,7 +196,8 @@ def mjx_rollout_fn(spec: WhiskerSpec, obstacle: Obstacle = WALL, impl: str | Non
         def sample(data, inputs):
             def substep(data, step_inputs):
                 p, q = step_inputs
-                data = data.replace(mocap_pos=p[None], mocap_quat=q[None])
+                data = data.replace(mocap_pos=p[None].astype(data.mocap_pos.dtype),
+                                    mocap_quat=q[None].astype(data.mocap_quat.dtype))
                 return mjx.step(mx, data), None
 
             data, _ = jax.lax.scan(substep, data, inputs)
