@@ -80,10 +80,10 @@ def one_device():
 
 
 # What the README claims: the split of a batch over devices changes no number, the
-# polished tables and the scores included. Two devices (the 2-core CI machine's split)
-# run in the suite, four (a padded batch) with -m slow.
+# polished tables and the scores included. Four devices (a padded batch, and ladders
+# split four ways) run in the suite, two (the 2-core machine's own split) with -m slow.
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("count", [2, pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("count", [4, pytest.param(2, marks=pytest.mark.slow)])
 def test_results_on_more_cpu_devices_are_bit_identical_to_one(one_device, count):
     run = _map_on(count)
     assert run["tempering_devices"] == count and one_device["tempering_devices"] == 1
