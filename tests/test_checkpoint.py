@@ -177,6 +177,56 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
         assert whole_json == cut_json, name
 
 
+_KILLED_TEMPERING = """
+    import hashlib, sys
+    import jax
+    import numpy as np
+    import tactile_bb as tbb
+    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    from tactile_bb.models.synthetic import random_scene
+
+    board, shapelets = random_scene(np.random.default_rng(3), num_tables=1, num_orphans=1, max_tables=4, max_legs=16)
+    problem = Problem.around(tbb.ModelParams.paper(), shapelets)
+    run = parallel_tempering(jax.random.key(5), problem, board, geometric_ladder(3, 0.3), 2, 6000, swap_every=5,
+                             checkpoint=sys.argv[1], checkpoint_every=30, resume=sys.argv[2:] == ["--resume"])
+    print(hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(run))).hexdigest())
+"""
+
+
+@pytest.mark.timeout(600)
+def test_a_tempering_process_killed_mid_chain_resumes_bit_identically(tmp_path):
+    """A process killed with SIGKILL between two of its 200 checkpoints, then resumed in
+    a new process: every array of the result is the uninterrupted process's, bit for
+    bit. (The processes share the suite's compilation cache: one compile.)"""
+    def start(folder, *extra):
+        log = open(tmp_path / f"{folder}{'-resumed' if extra else ''}.log", "w+")  # a full pipe would stall it
+        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_TEMPERING), str(tmp_path / folder),
+                                 *extra], stdout=log, stderr=subprocess.STDOUT, text=True)
+        return proc, log
+
+    def digest(proc, log):
+        code = proc.wait()
+        log.seek(0)
+        text = log.read()
+        log.close()
+        assert code == 0, text[-3000:]
+        return text.strip().splitlines()[-1]
+
+    whole = digest(*start("whole"))
+    cut, log = start("cut")
+    record = tmp_path / "cut" / "tempering.json"
+    while cut.poll() is None and not (record.exists() and json.loads(record.read_text() or "{}").get("progress", 0)):
+        time.sleep(0.01)
+    assert cut.poll() is None, "the run ended before it could be killed"
+    os.kill(cut.pid, signal.SIGKILL)
+    cut.wait()
+    log.close()
+    progress = json.loads(record.read_text())["progress"]
+    assert 0 < progress < 6000, progress
+    assert digest(*start("cut", "--resume")) == whole
+    assert json.loads(record.read_text())["progress"] == 6000
+
+
 def _without_times(record: dict) -> dict:
     """A result file without its timings (the only fields a resumed run may change)."""
     return {k: _without_times(v) if isinstance(v, dict) and k == "per_pose" else v
