@@ -515,7 +515,7 @@ SCALING_CHAINS = {"cpu": (1, 16, 256, 4096, 16384), "accelerator": (1, 16, 256, 
 SCALING_POSES = (1, 10, 100, 400, 1000, 4000)
 
 
-def bench_scaling(quick):
+def bench_scaling(quick, chain_counts=None, pose_counts=None):
     """Cost curves: seconds against the work, and the compiled program's memory.
 
     ``scaling_chains_*``: one blackboard step (the default move mixture at beta = 1, the
@@ -531,7 +531,7 @@ def bench_scaling(quick):
     config = SamplerConfig()
     kind = "cpu" if jax.devices()[0].platform == "cpu" else "accelerator"
     steps = 50 if quick else 200
-    for n in SCALING_CHAINS[kind][: 3 if quick else None]:
+    for n in (SCALING_CHAINS[kind][: 3 if quick else None] if chain_counts is None else chain_counts):
         run, size = _compiled(lambda k, p, b, n=n: _anneal(k, p, b, jnp.ones(steps), n, config, False).states.log_joint,
                               jax.random.key(0), problem, board)
         seconds = timed(run, jax.random.key(0), problem, board, repeats=1 if n >= 4096 else 3, min_time=0.0)
@@ -541,7 +541,7 @@ def bench_scaling(quick):
     settings = MappingSettings()
     _, params, poses, queues, domains, empty = paper_map_batch(settings)
     schedule, sampler = settings.schedule(), settings.sampler_config()
-    for count in SCALING_POSES[: 3 if quick else None]:
+    for count in (SCALING_POSES[: 3 if quick else None] if pose_counts is None else pose_counts):
         index = np.arange(count) % poses.shape[0]
         batch = (jax.random.split(jax.random.key(1), count), jax.tree.map(lambda x: x[index], queues), domains[index])
         batch = shard_batch(batch, count)
@@ -759,8 +759,11 @@ def main(argv=None):
     parser.add_argument("--only", choices=sorted(BENCHES), action="append", help="run only these benchmarks")
     parser.add_argument("--quick", action="store_true", help="fewer batches and repeats")
     parser.add_argument("--no-write", action="store_true", help="print only")
-    parser.add_argument("--chains", type=lambda v: [int(x) for x in v.split(",")],
-                        help="sampler chain counts, e.g. 8192,65536 (moves: the largest)")
+    counts = lambda v: [] if v == "none" else [int(x) for x in v.split(",")]  # noqa: E731
+    parser.add_argument("--chains", type=counts,
+                        help="chain counts, e.g. 8192,65536 (sampler, mixing, scaling; moves: the largest; "
+                             "'none' skips scaling's chains curve)")
+    parser.add_argument("--poses", type=counts, help="scaling's pose counts, e.g. 1000,4000 ('none' skips the curve)")
     args = parser.parse_args(argv)
     device = device_name()
     date = datetime.date.today().isoformat()
@@ -768,6 +771,7 @@ def main(argv=None):
     rows = []
     for name in args.only or [b for b in BENCHES if b not in ("moves", "scaling")]:  # these on request
         run_bench = (BENCHES[name](args.quick, args.chains) if name in ("sampler", "moves", "mixing")
+                     else bench_scaling(args.quick, args.chains, args.poses) if name == "scaling"
                      else BENCHES[name](args.quick))
         for bench, batch, value, unit in run_bench:
             row = dict(name=bench, device=device, batch=batch, value=float(value), unit=unit, date=date, versions=vers)
