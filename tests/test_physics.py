@@ -153,7 +153,7 @@ def test_mjx_agrees_with_the_c_engine_on_a_short_contact(impl):
 
 @pytest.mark.gpu
 @pytest.mark.timeout(600)
-def test_an_undersized_warp_buffer_is_an_error_not_a_log_line():
+def test_an_undersized_warp_buffer_is_an_error_not_a_log_line(monkeypatch):
     """Three worlds given room for two contacts in all: the broadphase drops some, and
     the rollout says so."""
     pytest.importorskip("warp")
@@ -161,20 +161,15 @@ def test_an_undersized_warp_buffer_is_an_error_not_a_log_line():
 
     from tactile_bb.sim import physics
 
-    pos, quat = (np.repeat(x, 3, 0) for x in _press(40))
-    fn = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)
-    _, overflow = fn(jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32))
+    pos, quat = (jnp.asarray(np.repeat(x, 3, 0), jnp.float32) for x in _press(40))
+    _, overflow = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)(pos, quat)
     check_overflow(overflow, "warp")  # the rule's buffers: no overflow
-    small = WarpCapacity(contacts_per_world=1, njmax=80, runs=2)  # naconmax 2 for three worlds
-    original = physics.warp_capacity
-    physics.warp_capacity = lambda model, runs: small
+    physics.mjx_rollout_fn.cache_clear()
+    monkeypatch.setattr(physics, "warp_capacity", lambda model, runs: WarpCapacity(1, 80, 2))  # naconmax 2
     try:
-        physics.mjx_rollout_fn.cache_clear()
-        fn = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)
-        _, overflow = fn(jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32))
+        _, overflow = physics.mjx_rollout_fn(SPEC, POLE, "warp", 3)(pos, quat)
     finally:
-        physics.warp_capacity = original
-        physics.mjx_rollout_fn.cache_clear()
+        physics.mjx_rollout_fn.cache_clear()  # no undersized function left for later tests
     with pytest.raises(PhysicsOverflowError, match="broadphase"):
         check_overflow(overflow, "warp")
 
