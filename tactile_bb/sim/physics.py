@@ -241,7 +241,9 @@ def rollout_mjx(spec: WhiskerSpec, obstacle_pos, obstacle_quat, obstacle: Obstac
     obstacle_pos, obstacle_quat = _check_poses(obstacle_pos, obstacle_quat, spec)
     impl = impl or default_mjx_impl()
     runs = obstacle_pos.shape[0]
-    padded = 1 << max(runs - 1, 0).bit_length()
+    if runs == 0:
+        return np.zeros((0, obstacle_pos.shape[1] // spec.substeps, 2))
+    padded = 1 << (runs - 1).bit_length()
     pad = [(0, padded - runs), (0, 0), (0, 0)]
     obstacle_pos, obstacle_quat = np.pad(obstacle_pos, pad, mode="edge"), np.pad(obstacle_quat, pad, mode="edge")
     fn = mjx_rollout_fn(spec, obstacle, impl, padded if impl == "warp" else None)
