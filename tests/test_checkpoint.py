@@ -139,6 +139,35 @@ _KILLED_MAP = """
 """
 
 
+def _start(code: str, log_path, *args):
+    """``python -c code *args`` with its output to ``log_path`` (a full pipe would stall
+    the child): ``(process, log)``."""
+    log = open(log_path, "w+")
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
+    return proc, log
+
+
+def _finish(proc, log) -> str:
+    """Wait for a process of ``_start``; its output, which must follow exit status 0."""
+    code = proc.wait()
+    log.seek(0)
+    text = log.read()
+    log.close()
+    assert code == 0, text[-3000:]
+    return text
+
+
+def _kill_once(proc, log, saved) -> None:
+    """SIGKILL ``proc`` as soon as ``saved()`` says a checkpoint is on disk, while it still runs."""
+    while proc.poll() is None and not saved():
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    log.close()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
@@ -147,30 +176,12 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
     arena = tmp_path / "arena.json"
     arena.write_text(json.dumps(ARENA.to_json()))
 
-    def cli(out, *extra):  # output to files: a full pipe would stall the child
-        log = open(tmp_path / f"{out.name}{'-resumed' if extra else ''}.log", "w+")
-        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_MAP), str(arena), str(out), *extra],
-                                stdout=log, stderr=subprocess.STDOUT, text=True)
-        return proc, log
+    def cli(out, *extra):
+        return _start(_KILLED_MAP, tmp_path / f"{out.name}{'-resumed' if extra else ''}.log", arena, out, *extra)
 
-    def finish(proc, log):
-        code = proc.wait()
-        log.seek(0)
-        text = log.read()
-        log.close()
-        assert code == 0, text[-3000:]
-        return text
-
-    finish(*cli(tmp_path / "whole"))
-    cut, log = cli(tmp_path / "cut")
-    record = tmp_path / "cut" / "checkpoint" / "fused.json"
-    while cut.poll() is None and not record.exists():
-        time.sleep(0.05)
-    assert cut.poll() is None, "the run ended before it could be killed"
-    os.kill(cut.pid, signal.SIGKILL)
-    cut.wait()
-    log.close()
-    out = finish(*cli(tmp_path / "cut", "--resume"))
+    _finish(*cli(tmp_path / "whole"))
+    _kill_once(*cli(tmp_path / "cut"), (tmp_path / "cut" / "checkpoint" / "fused.json").exists)
+    out = _finish(*cli(tmp_path / "cut", "--resume"))
     assert "resuming the fused map" in out
     for name in ("map.json", "metrics.json"):
         whole_json, cut_json = (_without_times(json.loads((tmp_path / run / name).read_text())) for run in ("whole", "cut"))
@@ -198,32 +209,18 @@ def test_a_tempering_process_killed_mid_chain_resumes_bit_identically(tmp_path):
     """A process killed with SIGKILL between two of its 200 checkpoints, then resumed in
     a new process: every array of the result is the uninterrupted process's, bit for
     bit. (The processes share the suite's compilation cache: one compile.)"""
-    def start(folder, *extra):
-        log = open(tmp_path / f"{folder}{'-resumed' if extra else ''}.log", "w+")  # a full pipe would stall it
-        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(_KILLED_TEMPERING), str(tmp_path / folder),
-                                 *extra], stdout=log, stderr=subprocess.STDOUT, text=True)
-        return proc, log
+    def digest(folder, *extra):
+        proc, log = _start(_KILLED_TEMPERING, tmp_path / f"{folder}{'-resumed' if extra else ''}.log",
+                           tmp_path / folder, *extra)
+        return _finish(proc, log).strip().splitlines()[-1]
 
-    def digest(proc, log):
-        code = proc.wait()
-        log.seek(0)
-        text = log.read()
-        log.close()
-        assert code == 0, text[-3000:]
-        return text.strip().splitlines()[-1]
-
-    whole = digest(*start("whole"))
-    cut, log = start("cut")
     record = tmp_path / "cut" / "tempering.json"
-    while cut.poll() is None and not (record.exists() and json.loads(record.read_text() or "{}").get("progress", 0)):
-        time.sleep(0.01)
-    assert cut.poll() is None, "the run ended before it could be killed"
-    os.kill(cut.pid, signal.SIGKILL)
-    cut.wait()
-    log.close()
+    whole = digest("whole")
+    _kill_once(*_start(_KILLED_TEMPERING, tmp_path / "cut.log", tmp_path / "cut"),
+               lambda: record.exists() and json.loads(record.read_text() or "{}").get("progress", 0) > 0)
     progress = json.loads(record.read_text())["progress"]
     assert 0 < progress < 6000, progress
-    assert digest(*start("cut", "--resume")) == whole
+    assert digest("cut", "--resume") == whole
     assert json.loads(record.read_text())["progress"] == 6000
 
 
