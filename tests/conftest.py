@@ -30,12 +30,23 @@ jax.config.update("jax_enable_x64", True)
 _CPU_BY_TEST: dict[str, float] = {}
 _COMPILE_BY_TEST: dict[str, float] = {}
 _compiling = [0.0, 0]  # seconds this process spent tracing, lowering and compiling; XLA compiles
+# Per program name: [seconds tracing, lowering and compiling, XLA compiles].
+_BY_PROGRAM: dict[str, list] = {}
+# TACTILE_BB_TEST_COMPILE_LOG=FILE appends every trace, lowering or compile over 1 s, with its test.
+_COMPILE_LOG = os.environ.get("TACTILE_BB_TEST_COMPILE_LOG")
 
 
-def _on_duration(event: str, duration: float, **_) -> None:
+def _on_duration(event: str, duration: float, fun_name: str = "?", **_) -> None:
     if event in COMPILE_EVENTS:
         _compiling[0] += duration
         _compiling[1] += event == COMPILE_EVENTS[-1]
+        entry = _BY_PROGRAM.setdefault(fun_name, [0.0, 0])
+        entry[0] += duration
+        entry[1] += event == COMPILE_EVENTS[-1]
+        if _COMPILE_LOG and duration > 1.0:
+            with open(_COMPILE_LOG, "a") as log:
+                log.write(f"{os.getpid()}\t{os.environ.get('PYTEST_CURRENT_TEST', '?').split(' ')[0]}\t{event.rsplit('/', 1)[-1]}"
+                          f"\t{fun_name}\t{duration:.2f}\n")
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_duration)
@@ -75,7 +86,7 @@ def pytest_runtest_protocol(item, nextitem):
 def _accounts() -> dict:
     mine, theirs = _cpu_split()
     return dict(cpu_by_test=_CPU_BY_TEST, compile_by_test=_COMPILE_BY_TEST, mine=mine, theirs=theirs,
-                compiling=list(_compiling))
+                compiling=list(_compiling), by_program=_BY_PROGRAM)
 
 
 _WORKER_ACCOUNTS: list[dict] = []
@@ -100,10 +111,14 @@ def pytest_terminal_summary(terminalreporter):
         return
     own = _accounts()
     workers = _WORKER_ACCOUNTS or [own]
-    by_test, compile_by_test = {}, {}
+    by_test, compile_by_test, by_program = {}, {}, {}
     for accounts in workers:
         by_test.update(accounts["cpu_by_test"])
         compile_by_test.update(accounts["compile_by_test"])
+        for name, (seconds, programs) in accounts.get("by_program", {}).items():
+            entry = by_program.setdefault(name, [0.0, 0])
+            entry[0] += seconds
+            entry[1] += programs
     # TACTILE_BB_TEST_CPU_TOP=0 lists every test.
     top = sorted(by_test.items(), key=lambda kv: -kv[1])[:int(os.environ.get("TACTILE_BB_TEST_CPU_TOP", "25")) or None]
     if top:
@@ -111,6 +126,14 @@ def pytest_terminal_summary(terminalreporter):
                                     "wall time its process spent compiling in them:")
         for nodeid, seconds in top:
             terminalreporter.write_line(f"  {seconds:7.1f}  {compile_by_test.get(nodeid, 0.0):7.1f}  {nodeid}")
+    # Where the compile time goes, by program (TACTILE_BB_TEST_PROGRAMS_TOP, 0 for all).
+    programs_top = sorted(by_program.items(), key=lambda kv: -kv[1][0])
+    programs_top = programs_top[:int(os.environ.get("TACTILE_BB_TEST_PROGRAMS_TOP", "10")) or None]
+    if programs_top:
+        terminalreporter.write_line("Wall time the test processes spent tracing, lowering and compiling, by program "
+                                    "(s, XLA compiles):")
+        for name, (seconds, programs) in programs_top:
+            terminalreporter.write_line(f"  {seconds:7.1f}  {programs:5d}  {name}")
     # The suite is budgeted by CPU time (a loaded machine stretches wall time).
     mine = sum(a["mine"] for a in workers) + (own["mine"] if _WORKER_ACCOUNTS else 0.0)
     theirs = sum(a["theirs"] for a in workers)
