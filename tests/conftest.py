@@ -36,13 +36,17 @@ _BY_PROGRAM: dict[str, list] = {}
 _COMPILE_LOG = os.environ.get("TACTILE_BB_TEST_COMPILE_LOG")
 
 
+def _count(table: dict[str, list], name: str, seconds: float, compiles: int) -> None:
+    entry = table.setdefault(name, [0.0, 0])
+    entry[0] += seconds
+    entry[1] += compiles
+
+
 def _on_duration(event: str, duration: float, fun_name: str = "?", **_) -> None:
     if event in COMPILE_EVENTS:
         _compiling[0] += duration
         _compiling[1] += event == COMPILE_EVENTS[-1]
-        entry = _BY_PROGRAM.setdefault(fun_name, [0.0, 0])
-        entry[0] += duration
-        entry[1] += event == COMPILE_EVENTS[-1]
+        _count(_BY_PROGRAM, fun_name, duration, event == COMPILE_EVENTS[-1])
         if _COMPILE_LOG and duration > 1.0:
             with open(_COMPILE_LOG, "a") as log:
                 log.write(f"{os.getpid()}\t{os.environ.get('PYTEST_CURRENT_TEST', '?').split(' ')[0]}\t{event.rsplit('/', 1)[-1]}"
@@ -116,9 +120,7 @@ def pytest_terminal_summary(terminalreporter):
         by_test.update(accounts["cpu_by_test"])
         compile_by_test.update(accounts["compile_by_test"])
         for name, (seconds, programs) in accounts.get("by_program", {}).items():
-            entry = by_program.setdefault(name, [0.0, 0])
-            entry[0] += seconds
-            entry[1] += programs
+            _count(by_program, name, seconds, programs)
     # TACTILE_BB_TEST_CPU_TOP=0 lists every test.
     top = sorted(by_test.items(), key=lambda kv: -kv[1])[:int(os.environ.get("TACTILE_BB_TEST_CPU_TOP", "25")) or None]
     if top:
