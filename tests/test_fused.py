@@ -198,23 +198,33 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
     # Rows r * C + c of the ordered states hold rung r of ladder c: the final record's
     # per-rung log-joints (taken through the swap labels inside the run) come back in
     # that order, and a continuation from them reuses the compiled run and adds up.
-    permuted = 0
-    for run in scene_runs.values():
-        R, C = run.state_of_rung.shape
-        ordered = F.rung_ordered_states(run)
-        np.testing.assert_allclose(np.asarray(ordered.log_joint).reshape(R, C), np.asarray(run.samples.log_joint[-1]),
-                                   atol=1e-6)
-        permuted += not np.array_equal(np.asarray(run.state_of_rung), np.broadcast_to(np.arange(R)[:, None], (R, C)))
-    assert permuted, "the swaps left every state at its first rung in both runs: the check would not see a wrong order"
-    run = scene_runs["unswept"]
-    ordered = F.rung_ordered_states(run)
-    model, data = _scene()
+    # Each run is continued at least once (the continuation's check) and up to four
+    # times until some ladder ends permuted (one compiled program). With a few accepted
+    # swaps per segment a 2-rung ladder ends at its first rung's state about half the
+    # time, so all 2 ladders x 5 segments x 2 scenes end unpermuted with probability
+    # about 2**-20.
     settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
-    more = F.run_fused(jax.random.key(2), F.FusedProblem(model, data), ordered, geometric_ladder(R, 0.5), 60, 20,
-                       config=fused_config(settings))
-    both = F.concatenate_runs(run, more)
-    assert both.samples.table_active.shape[0] == 120
-    np.testing.assert_array_equal(np.asarray(both.stats.proposed), np.asarray(run.stats.proposed + more.stats.proposed))
+    permuted = 0
+    for name, swept in (("unswept", ()), ("swept", SWEPT)):
+        run = scene_runs[name]
+        problem = F.FusedProblem(*_scene(swept))
+        R, C = run.state_of_rung.shape
+        for continuation in range(5):
+            ordered = F.rung_ordered_states(run)
+            np.testing.assert_allclose(np.asarray(ordered.log_joint).reshape(R, C),
+                                       np.asarray(run.samples.log_joint[-1]), atol=1e-6)
+            identity = np.broadcast_to(np.arange(R)[:, None], (R, C))
+            permuted += int((np.asarray(run.state_of_rung) != identity).any(0).sum())
+            if (continuation >= 1 and permuted) or continuation == 4:
+                break
+            more = F.run_fused(jax.random.key(2 + continuation), problem, ordered, geometric_ladder(R, 0.5), 60, 20,
+                               config=fused_config(settings))
+            both = F.concatenate_runs(run, more)
+            assert both.samples.table_active.shape[0] == run.samples.table_active.shape[0] + 60
+            np.testing.assert_array_equal(np.asarray(both.stats.proposed),
+                                          np.asarray(run.stats.proposed + more.stats.proposed))
+            run = more
+    assert permuted, "the swaps left every state at its first rung in every run: the check would not see a wrong order"
 
 
 def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
@@ -253,11 +263,19 @@ def _legs_near(run, point, radius=0.5):
     return near[s.leg_active.shape[0] // 2:].any(-1)  # [N, C] after burn-in
 
 
+def _cold_states(run):
+    """The run's final beta = 1 states ``[C, ...]`` (NumPy): rung 0 of the rung-ordered states."""
+    return jax.tree.map(lambda x: np.asarray(x)[:run.state_of_rung.shape[1]], F.rung_ordered_states(run))
+
+
+def _legs_near_final(run, point, radius=0.5):
+    board = _cold_states(run).board
+    return (board.leg_active & (np.linalg.norm(board.leg_pose[..., :2] - np.asarray(point), axis=-1) < radius)).any(-1)
+
+
 def _walls_near(run, point, radius=0.8):
-    states = jax.tree.map(np.asarray, run.states)
-    rows = np.asarray(run.state_of_rung)[0] * run.state_of_rung.shape[1] + np.arange(run.state_of_rung.shape[1])
-    near = states.wall_active[rows] & (np.linalg.norm(states.wall_pose[rows, :, :2] - np.asarray(point), axis=-1) < radius)
-    return near.any(-1)
+    states = _cold_states(run)
+    return (states.wall_active & (np.linalg.norm(states.wall_pose[..., :2] - np.asarray(point), axis=-1) < radius)).any(-1)
 
 
 def test_a_wall_contact_is_explained_by_a_wall_not_a_table(scene_runs):
@@ -277,16 +295,19 @@ def test_a_wall_contact_is_explained_by_a_wall_not_a_table(scene_runs):
 def _explained(run, shapelets=slice(16, 18)):
     """How much more than the null cause explains the leg's two reports, in the final
     beta = 1 states: ``cause sum / c_S`` per state and report."""
-    rows = np.asarray(run.state_of_rung)[0] * run.state_of_rung.shape[1] + np.arange(run.state_of_rung.shape[1])
-    return np.asarray(run.states.cause_sums)[rows][:, shapelets] / PARAMS.c_S
+    return _cold_states(run).cause_sums[:, shapelets] / PARAMS.c_S
 
 
 def test_swept_free_space_removes_a_leg_hypothesis(scene_runs):
     # Unswept, the two reports at (5, 5.25) are explained by a leg (or a wall piece);
     # swept through, a leg there pays 10 nats and the reports are left to the null
     # cause (a piece may float half a dm off them, explaining them weakly).
-    assert _legs_near(scene_runs["unswept"], (5.0, 5.0)).mean() + _walls_near(scene_runs["unswept"], (5.0, 5.25)).mean() > 0.5
-    assert np.all(_explained(scene_runs["unswept"]) > 10)
+    # In every final beta = 1 state a leg or a wall piece stands at the reports: the
+    # per-state check, not a fraction over a short run's draws, which would move with
+    # the random stream.
+    unswept = scene_runs["unswept"]
+    assert (_legs_near_final(unswept, (5.0, 5.0), 0.8) | _walls_near(unswept, (5.0, 5.25))).all()
+    assert np.all(_explained(unswept) > 10)
     assert _legs_near(scene_runs["swept"], (5.0, 5.0)).mean() < 0.1
     assert np.all(_explained(scene_runs["swept"]) < 2)
 
@@ -350,6 +371,8 @@ def test_leader_clusters_equal_recounting_every_round():
     centres = rng.uniform(-10, 10, (8, 3))
     points = np.concatenate([centres[rng.integers(0, 8, 600)] + rng.normal(0, [0.4, 0.4, 0.2], (600, 3)),
                              rng.uniform(-10, 10, (60, 3)), np.repeat(centres[:1], 5, 0)])
+    # Exact copies scattered through the order, as a chain that kept a table gives them.
+    points = np.concatenate([points, points[rng.integers(0, len(points), 400)]])[rng.permutation(len(points) + 400)]
     remaining, expected = np.ones(len(points), bool), []
     while remaining.any():
         idx = np.flatnonzero(remaining)

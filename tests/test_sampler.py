@@ -333,3 +333,19 @@ def test_adoption_takes_orphans_near_a_corner_at_their_nearest_corner():
             np.testing.assert_array_equal(np.asarray(new_parent)[clear], np.where(expected, k, parent)[clear])
             np.testing.assert_array_equal(np.asarray(new_corner)[clear],
                                           np.where(expected, gaps.argmin(-1), np.where(orphans, -1, 1))[clear])
+
+
+def test_below_is_the_multiply_shift_draw_of_one_word():
+    """``below(key, n)`` is ``floor(bits * n / 2^32)`` of the key's one 32-bit word,
+    computed exactly here in 64 bits, for counts up to its limit; a count under one
+    gives 0; over the limit it is ``jax.random.randint``'s draw."""
+    from tactile_bb.inference.proposals import BELOW_MAX, below
+
+    keys = jax.random.split(jax.random.key(11), 4096)
+    words = np.asarray(jax.vmap(lambda k: jax.random.bits(k, (), jnp.uint32))(keys)).astype(np.uint64)
+    for n in (1, 2, 3, 4, 7, 1000, 40_961, BELOW_MAX):
+        drawn = np.asarray(jax.jit(jax.vmap(lambda k, n=n: below(k, n, BELOW_MAX)))(keys))
+        np.testing.assert_array_equal(drawn, (words * np.uint64(n)) >> np.uint64(32), err_msg=str(n))
+    assert int(below(keys[0], 0, 4)) == 0 and int(below(keys[0], -3, 4)) == 0
+    big = np.asarray(jax.vmap(lambda k: below(k, 100_000, 100_000))(keys[:8]))
+    np.testing.assert_array_equal(big, np.asarray(jax.vmap(lambda k: jax.random.randint(k, (), 0, 100_000))(keys[:8])))

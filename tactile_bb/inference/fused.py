@@ -234,7 +234,7 @@ def _log_trunc_normal(x, sigma):
 
 
 def _pick_shapelet(key, data: ArenaData):
-    slot = jax.random.randint(key, (), 0, jnp.maximum(data.count, 1))
+    slot = Q.below(key, data.count, data.active_index.shape[0])
     return data.active_index[slot]
 
 

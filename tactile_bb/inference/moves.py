@@ -61,7 +61,7 @@ def leg_width_draw(key, problem, board: Board, birth, victim):
     widths = classes.leg_widths.astype(dtype)
     if classes.num_leg_widths == 1:
         return widths[0], jnp.zeros((), dtype)
-    born = widths[jax.random.randint(key, (), 0, classes.num_leg_widths)]
+    born = widths[Q.below(key, classes.num_leg_widths, classes.num_leg_widths)]
     return jnp.where(birth, born, board.leg_width[victim]), -jnp.log(jnp.asarray(classes.num_leg_widths, dtype))
 
 
@@ -81,7 +81,7 @@ def draw_child_birth_death(key, state: BoardChain, problem: BoardProblem, config
     birth = jax.random.bernoulli(k_dir)  # selects inputs, as in every birth/death pair
     free, full = _first_free(board.leg_active)
     born_parent, _ = Q.choose(k_table, board.table_active)
-    born_corner = jax.random.randint(k_corner, (), 0, 4)
+    born_corner = Q.below(k_corner, 4, 4)
     victim, count = Q.choose(k_pick, parented)  # count: the parented legs, before either side
     parent = jnp.where(birth, born_parent, board.leg_parent[victim])
     corner = jnp.where(birth, born_corner, board.leg_corner[victim])
@@ -141,7 +141,7 @@ def draw_table_birth_death(key, state: BoardChain, problem: BoardProblem, config
     else:
         # Rival sizes: a birth draws its class uniformly (a death names its victim's),
         # the class's probability joining the proposal density.
-        born_class = jax.random.randint(jax.random.fold_in(k_dir, 1), (), 0, classes.num_classes)
+        born_class = Q.below(jax.random.fold_in(k_dir, 1), classes.num_classes, classes.num_classes)
         size = classes.sizes.astype(board.table_pose.dtype)[
             jnp.where(birth, born_class, classes.class_of(board.table_size[victim]))]
         log_q_class = -jnp.log(float(classes.num_classes))

@@ -116,6 +116,29 @@ def _matches(pose, candidates):
     return gap < _MATCH_TOL
 
 
+# The largest count ``below`` takes from one 32-bit word (its products stay in 32 bits).
+BELOW_MAX = 2**16 - 1
+
+
+def below(key: PRNGKeyArray, n, bound: int) -> Int[Array, ""]:
+    """A uniform integer in ``[0, n)`` (0 where ``n < 1``); ``bound`` (static) is the
+    largest ``n`` can be.
+
+    One 32-bit word by the multiply-shift rule, ``floor(bits * n / 2^32)``, each value
+    within ``n / 2^32`` of its probability ``1 / n`` (under 1.6e-5 relative for every
+    ``n <= BELOW_MAX``). ``jax.random.randint`` spends a key split and two words on
+    the same draw, and its threefry rounds are about a fifth of a sampler program's
+    compile time on a CPU; where ``bound`` exceeds ``BELOW_MAX`` it is used instead."""
+    n = jnp.maximum(jnp.asarray(n, jnp.int32), 1)
+    if bound > BELOW_MAX:
+        return jax.random.randint(key, (), 0, n)
+    bits, m = jax.random.bits(key, (), jnp.uint32), n.astype(jnp.uint32)
+    # floor(bits * n / 2^32) from 16-bit halves: floor((hi n + floor(lo n / 2^16)) / 2^16)
+    # is exact, and hi n + n < 2^32 for n < 2^16.
+    high, low = bits >> 16, bits & jnp.uint32(0xFFFF)
+    return ((high * m + ((low * m) >> 16)) >> 16).astype(jnp.int32)
+
+
 def choose(key: PRNGKeyArray, mask: Bool[Array, " N"]) -> tuple[Int[Array, ""], Int[Array, ""]]:
     """Uniform index among ``mask``'s true entries (0 if none), and how many there are.
 
@@ -123,7 +146,7 @@ def choose(key: PRNGKeyArray, mask: Bool[Array, " N"]) -> tuple[Int[Array, ""], 
     cost a random draw per slot."""
     rank = jnp.cumsum(mask)
     count = rank[-1]
-    pick = jax.random.randint(key, (), 0, jnp.maximum(count, 1))
+    pick = below(key, count, mask.shape[0])
     return jnp.argmax(rank > pick).astype(jnp.int32), count
 
 
@@ -148,7 +171,7 @@ def sample_orphan_leg(key, shapelets, leg_width, scales: ProposalScales, domain,
     domain (so that legs far from every shapelet can die); or candidate-uniform."""
     k_pick, k_noise, k_mix, k_uniform = jax.random.split(key, 4)
     if leg_candidates is not None:
-        idx = jax.random.randint(k_pick, (), 0, leg_candidates.shape[0])
+        idx = below(k_pick, leg_candidates.shape[0], leg_candidates.shape[0])
         return leg_candidates[idx]
     s, _ = choose(k_pick, shapelets.mask)
     mean = shapelet_leg_means(shapelets, leg_width)[s]
@@ -330,7 +353,7 @@ def sample_table(key, board: Board, components: TableComponents, table_size, sca
     part = jax.random.uniform(k_mix, (), mean.dtype)
     use_uniform = (part < scales.uniform_weight) | ~components.usable
     if table_candidates is not None:
-        uniform = table_candidates[jax.random.randint(k_uniform, (), 0, table_candidates.shape[0])]
+        uniform = table_candidates[below(k_uniform, table_candidates.shape[0], table_candidates.shape[0])]
         return jnp.where(use_uniform, uniform, table_candidates[_nearest(mean, table_candidates)])
     # Heading first, then the centre that puts the chosen corner on the leg; the
     # centre does not depend on which of the table's two copies is kept.
@@ -402,7 +425,7 @@ def walk(key, pose, sigma_xy, sigma_theta, candidates=None):
     """Symmetric pose move: a Gaussian step (heading on the full circle: the caller
     takes it to the object's fundamental domain), or a uniform jump among candidates."""
     if candidates is not None:
-        return candidates[jax.random.randint(key, (), 0, candidates.shape[0])]
+        return candidates[below(key, candidates.shape[0], candidates.shape[0])]
     step = jax.random.normal(key, (3,), pose.dtype) * jnp.array([sigma_xy, sigma_xy, sigma_theta], pose.dtype)
     return _wrap_pose(pose + step)
 

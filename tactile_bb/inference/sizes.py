@@ -50,9 +50,9 @@ def draw_table_resize(key, state: BoardChain, problem: BoardProblem, config: Sam
     k, n_tables = Q.choose(k_table, board.table_active)
     old = table_row(board, k)
     num_classes = classes.num_classes
-    step = jax.random.randint(k_class, (), 1, max(num_classes, 2))  # any other class
+    step = 1 + Q.below(k_class, num_classes - 1, max(num_classes - 1, 1))  # any other class
     new_size = classes.sizes.astype(dtype)[(classes.class_of(old.size) + step) % num_classes]
-    anchor = jax.random.randint(k_anchor, (), 0, 4)
+    anchor = Q.below(k_anchor, 4, 4)
     pose = resized_pose(old.pose, old.size, new_size, anchor)
     # The board without the table: its children orphaned, as both sides' rule A reads it.
     before, before_orphans, children = without_table(board, k)
@@ -85,7 +85,7 @@ def draw_leg_resize(key, state: BoardChain, problem: BoardProblem, config: Sampl
     widths = classes.leg_widths.astype(board.leg_pose.dtype)
     count = classes.num_leg_widths
     now = jnp.argmin(jnp.abs(widths - old.width))
-    width = widths[(now + jax.random.randint(k_width, (), 1, max(count, 2))) % count]
+    width = widths[(now + 1 + Q.below(k_width, count - 1, max(count - 1, 1))) % count]
     row = LegRow(old.pose, width, old.texture, old.parent, old.corner, old.active)
     valid = (n_legs > 0) & (count > 1) & jnp.any(widths == old.width)
     return leg_draft(board, j, row, jnp.zeros((), board.leg_pose.dtype), valid, move)
