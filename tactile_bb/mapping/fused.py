@@ -376,15 +376,26 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     ``square [n]`` says so) leads a cluster of all of them, until none is
     left. Neighbour counts are computed once, in blocks of poses sorted by x (a block
     meets only the poses in its x range), and lowered as clusters are removed: at most
-    O(n^2) time and O(block n) memory, where recounting every round cost O(k n^2) for
-    k clusters and an n x n matrix."""
+    O(u^2) time and O(block u) memory for u distinct poses, where recounting every
+    round cost O(k n^2) for k clusters and an n x n matrix.
+
+    A chain that kept a table from one record to the next repeats its pose exactly (on
+    the paper arena's default run, 6 325 sampled tables held 1 206 distinct poses):
+    the copies have the same neighbours, so the counting runs over distinct poses, each
+    weighted by its copies, and gives the clusters of counting every copy."""
+    square = np.zeros(len(points), bool) if square is None else np.asarray(square, bool)
+    if len(points) == 0:
+        return []
+    _, first, of_point, copies = np.unique(np.column_stack([points, square]), axis=0, return_index=True,
+                                                  return_inverse=True, return_counts=True)
+    of_point = of_point.reshape(-1)
+    points, square = points[first], square[first]
     xy = points[:, :2]
     # |theta_a - theta_b| < max_angle modulo pi  <=>  cos 2(theta_a - theta_b) > cos 2 max_angle
     c2, s2 = np.cos(2 * points[:, 2]), np.sin(2 * points[:, 2])
     cos_max = math.cos(2 * max_angle) if max_angle <= math.pi / 2 else -np.inf
     c4, s4 = np.cos(4 * points[:, 2]), np.sin(4 * points[:, 2])
     cos_max4 = math.cos(4 * max_angle) if max_angle <= math.pi / 4 else -np.inf
-    square = np.zeros(len(points), bool) if square is None else np.asarray(square, bool)
 
     def close(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [len(a), len(b)]
         d = xy[a, None] - xy[None, b]
@@ -393,13 +404,13 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
         quarter_turn = c4[a, None] * c4[None, b] + s4[a, None] * s4[None, b] > cos_max4
         return near & np.where(square[a, None] & square[None, b], quarter_turn, half_turn)
 
-    def count(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # neighbours of cols among rows
+    def count(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # neighbours of cols among rows' copies
         out = np.zeros(len(cols), np.int64)
         rows = rows[np.argsort(xy[rows, 0], kind="stable")]
         for i in range(0, len(rows), block):
             x = xy[rows[i:i + block], 0]
             reach = np.flatnonzero((xy[cols, 0] > x[0] - max_distance) & (xy[cols, 0] < x[-1] + max_distance))
-            out[reach] += close(rows[i:i + block], cols[reach]).sum(0)
+            out[reach] += copies[rows[i:i + block]] @ close(rows[i:i + block], cols[reach])
         return out
 
     everyone = np.arange(len(points))
@@ -408,13 +419,15 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     clusters = []
     while remaining.any():
         idx = np.flatnonzero(remaining)
-        leader = idx[np.argmax(counts[idx])]  # the first of equals, as idx is sorted
+        # The first pose of equals, in the order the poses were given.
+        tied = idx[counts[idx] == counts[idx].max()]
+        leader = tied[np.argmin(first[tied])]
         members = idx[close(np.array([leader]), idx)[0]]
         remaining[members] = False
         rest = np.flatnonzero(remaining)
         if rest.size:
             counts[rest] -= count(members, rest)
-        clusters.append(members)
+        clusters.append(np.flatnonzero(np.isin(of_point, members)))
     return clusters
 
 
