@@ -15,6 +15,7 @@ that contact's sigma_theta.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import equinox as eqx
 import jax
@@ -149,7 +150,7 @@ def _legendre_basis(angle_deg, range_deg, degree: int):
 
 def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage: float = 0.3, nu: float = 5.0,
                         temperature: float = 4.0, resolution_deg: float = 0.5,
-                        range_deg: tuple[float, float] | None = None) -> AnglePosterior:
+                        range_deg: tuple[float, float] | None = None, mask=None) -> AnglePosterior:
     """Fit `AnglePosterior` to calibration ``windows [N, L, C]`` at ``angle_deg [N]``:
     the mean's coefficients by least squares (optimistix, through `fit_linear`, one
     fit per feature), the covariance from the residuals. The defaults were picked on
@@ -157,38 +158,67 @@ def fit_angle_posterior(windows, angle_deg, degree: int | None = None, shrinkage
     Gaussian or Student-t) and checked on independent datasets (RESULTS.md).
     ``degree`` defaults to 3, or one less than the number of distinct angles;
     ``range_deg`` (the walls the sensor may meet, the prior's support) to the
-    training angles' range."""
+    training angles' range. ``mask [N]`` (bool) fits to the runs it marks only, as
+    if the others were not given: the folds of a cross-validation then share one
+    shape and one compiled fit."""
     windows, angle_deg = jnp.asarray(windows), np.asarray(angle_deg, float)
     if windows.ndim != 3 or angle_deg.shape != windows.shape[:1]:
         raise ValueError(f"windows must be [N, L, C] and angle_deg [N], got shapes {windows.shape} and {angle_deg.shape}")
+    mask = _checked_mask(mask, angle_deg.shape[0])
     if not (np.all(np.isfinite(angle_deg)) and bool(jnp.all(jnp.isfinite(windows)))):
         raise ValueError("windows and angle_deg must be finite (NaN or inf found)")
-    distinct = len(np.unique(angle_deg))
+    distinct = len(np.unique(angle_deg[mask]))
     degree = min(3, distinct - 1) if degree is None else degree
     if degree < 1 or not 0 <= shrinkage <= 1 or not nu > 0 or not temperature > 0 or not resolution_deg > 0:
         raise ValueError(f"fit_angle_posterior: need degree >= 1, shrinkage in [0, 1], nu > 0, temperature > 0 and "
                          f"resolution_deg > 0, got {degree}, {shrinkage}, {nu}, {temperature}, {resolution_deg}")
     if distinct <= degree:
         raise ValueError(f"angle_deg: a degree-{degree} mean needs more than {degree} distinct angles, got {distinct}")
-    features = angle_features(windows)
-    mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    z = (features - mean) / scale
-    range_deg = (float(angle_deg.min()), float(angle_deg.max())) if range_deg is None else tuple(map(float, range_deg))
+    range_deg = ((float(angle_deg[mask].min()), float(angle_deg[mask].max())) if range_deg is None
+                 else tuple(map(float, range_deg)))
     if not range_deg[0] < range_deg[1]:
         raise ValueError(f"range_deg must be an increasing pair, got {range_deg}")
-    basis = _legendre_basis(angle_deg, range_deg, degree).astype(z.dtype)  # [N, D]
-    n, f = z.shape
-    fit = fit_linear(jnp.broadcast_to(basis, (f,) + basis.shape), z.T)
-    if not bool(jnp.all(fit.ok)):
+    mean, scale, coef, precision, ok = _posterior_fit(windows, jnp.asarray(angle_deg, windows.dtype), jnp.asarray(mask),
+                                                      shrinkage, range_deg, degree)
+    if not bool(ok):
         raise ValueError("the angle posterior's mean fit failed")
-    residual = z - basis @ fit.coef.T
-    covariance = residual.T @ residual / max(n - basis.shape[1], 1)
+    grid = jnp.arange(range_deg[0], range_deg[1] + resolution_deg / 2, resolution_deg, dtype=mean.dtype)
+    return AnglePosterior(mean, scale, coef, precision, grid, range_deg, float(nu), float(temperature))
+
+
+def _checked_mask(mask, n: int) -> np.ndarray:
+    if mask is None:
+        return np.ones(n, bool)
+    mask = np.asarray(mask)
+    if mask.shape != (n,) or mask.dtype != bool or not mask.any():
+        raise ValueError(f"mask must be a boolean [{n}] marking at least one run, got dtype {mask.dtype} and shape "
+                         f"{mask.shape}")
+    return mask
+
+
+def _masked_standardised(features, mask):
+    """Features standardised by the marked rows' mean and (population) spread; the
+    other rows set to 0, so that nothing of theirs reaches a fit."""
+    count = jnp.sum(mask)
+    keep = mask[:, None]
+    mean = jnp.sum(jnp.where(keep, features, 0.0), 0) / count
+    scale = jnp.sqrt(jnp.sum(jnp.where(keep, (features - mean) ** 2, 0.0), 0) / count)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    return jnp.where(keep, (features - mean) / scale, 0.0), mean, scale
+
+
+@partial(jax.jit, static_argnames=("range_deg", "degree"))
+def _posterior_fit(windows, angle_deg, mask, shrinkage, range_deg, degree):
+    z, mean, scale = _masked_standardised(angle_features(windows), mask)
+    basis = _legendre_basis(angle_deg, range_deg, degree).astype(z.dtype)  # [N, D]
+    f = z.shape[1]
+    weight = mask.astype(z.dtype)
+    fit = fit_linear(jnp.broadcast_to(basis, (f,) + basis.shape), z.T, jnp.broadcast_to(weight, (f,) + weight.shape))
+    residual = jnp.where(mask[:, None], z - basis @ fit.coef.T, 0.0)
+    covariance = residual.T @ residual / jnp.maximum(jnp.sum(weight) - basis.shape[1], 1.0)
     covariance = ((1 - shrinkage) * covariance + shrinkage * jnp.diag(jnp.diag(covariance))
                   + 1e-3 * jnp.eye(f, dtype=z.dtype))  # the jitter keeps features constant in training usable
-    grid = jnp.arange(range_deg[0], range_deg[1] + resolution_deg / 2, resolution_deg, dtype=z.dtype)
-    return AnglePosterior(mean, scale, fit.coef, jnp.linalg.inv(covariance), grid, range_deg, float(nu),
-                          float(temperature))
+    return mean, scale, fit.coef, jnp.linalg.inv(covariance), jnp.all(fit.ok)
 
 
 @eqx.filter_jit
@@ -224,25 +254,31 @@ def predict_angle_posterior(model: AnglePosterior, windows) -> tuple[np.ndarray,
     return np.asarray(mean), np.asarray(sd)
 
 
-def fit_angle_regression(windows, angle_deg, ridge: float = 0.1) -> AngleRegression:
+def fit_angle_regression(windows, angle_deg, ridge: float = 0.1, mask=None) -> AngleRegression:
     """Least squares (optimistix, through `fit_linear`) of the angle on
     `window_features`, with a ridge penalty ``ridge`` per row on every standardised
     coefficient but the intercept. The default was picked on the seed-0 dataset among
-    0.01 ... 1 (no nested selection)."""
+    0.01 ... 1 (no nested selection). ``mask [N]`` as in `fit_angle_posterior`."""
     if ridge < 0:
         raise ValueError(f"ridge must be >= 0, got {ridge}")
-    features = window_features(jnp.asarray(windows))
-    mean, scale = jnp.mean(features, 0), jnp.std(features, 0)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    z = (features - mean) / scale
-    n, f = z.shape
-    design = jnp.concatenate([jnp.concatenate([z, jnp.ones((n, 1), z.dtype)], 1),
-                              jnp.sqrt(ridge * n) * jnp.eye(f, f + 1, dtype=z.dtype)], 0)
-    target = jnp.concatenate([jnp.asarray(angle_deg, z.dtype), jnp.zeros(f, z.dtype)])
-    fit = fit_linear(design, target)
-    if not bool(fit.ok):
+    windows = jnp.asarray(windows)
+    mask = _checked_mask(mask, windows.shape[0])
+    mean, scale, coef, ok = _regression_fit(windows, jnp.asarray(angle_deg, windows.dtype), jnp.asarray(mask), ridge)
+    if not bool(ok):
         raise ValueError("the angle regression fit failed")
-    return AngleRegression(mean, scale, fit.coef)
+    return AngleRegression(mean, scale, coef)
+
+
+@jax.jit
+def _regression_fit(windows, angle_deg, mask, ridge):
+    z, mean, scale = _masked_standardised(window_features(windows), mask)
+    n, f = z.shape
+    count = jnp.sum(mask).astype(z.dtype)
+    design = jnp.concatenate([jnp.concatenate([z, jnp.ones((n, 1), z.dtype)], 1),
+                              jnp.sqrt(ridge * count) * jnp.eye(f, f + 1, dtype=z.dtype)], 0)
+    target = jnp.concatenate([jnp.where(mask, angle_deg, 0.0), jnp.zeros(f, z.dtype)])
+    fit = fit_linear(design, target, jnp.concatenate([mask.astype(z.dtype), jnp.ones(f, z.dtype)]))
+    return mean, scale, fit.coef, fit.ok
 
 
 def predict_angle(model: AngleRegression, windows) -> np.ndarray:
@@ -267,24 +303,33 @@ def leave_one_run_out(windows, angle_deg, run, contact=None, estimators=ESTIMATO
     contact = np.ones(len(run), bool) if contact is None else np.asarray(contact, bool)
     angles = np.unique(angle_deg)
     predictions = {name: np.empty(len(run)) for name in estimators}
+    host = np.asarray(windows)  # the templates' means, once off the device
+    # Every fold fits on all runs with a mask and predicts all of them: one shape, so
+    # one compiled program per fit for the whole protocol (subsets of each fold's size
+    # compiled some 470 small programs).
     for held in np.unique(run):
         train, test = (run != held) & contact, np.flatnonzero(run == held)
-        fitted = windows[np.flatnonzero(train)]
         if {"paper", "interpolated"} & set(estimators):
-            present = np.array([np.any(train & (angle_deg == a)) for a in angles])
-            templates = jnp.stack([jnp.mean(windows[np.flatnonzero(train & (angle_deg == a))], 0)
-                                   for a in angles[present]])
+            present, templates = _templates(host, angle_deg, train, angles)
         if "paper" in estimators:
-            predictions["paper"][test] = classify_paper(template_errors(windows[test], templates), angles[present])
+            predictions["paper"][test] = classify_paper(template_errors(windows[test], templates), present)
         if "interpolated" in estimators:
-            predictions["interpolated"][test] = classify_interpolated(windows[test], templates, angles[present])
+            predictions["interpolated"][test] = classify_interpolated(windows[test], templates, present)
         if "regression" in estimators:
-            predictions["regression"][test] = predict_angle(fit_angle_regression(fitted, angle_deg[train]), windows[test])
+            model = fit_angle_regression(windows, angle_deg, mask=train)
+            predictions["regression"][test] = predict_angle(model, windows)[test]
         if "posterior" in estimators:
             # The prior covers every angle of the protocol, also one whose runs are all held out.
-            posterior = fit_angle_posterior(fitted, angle_deg[train], range_deg=(angles[0], angles[-1]))
-            predictions["posterior"][test] = predict_angle_posterior(posterior, windows[test])[0]
+            posterior = fit_angle_posterior(windows, angle_deg, range_deg=(angles[0], angles[-1]), mask=train)
+            predictions["posterior"][test] = predict_angle_posterior(posterior, windows)[0][test]
     return {name: p - angle_deg for name, p in predictions.items()}
+
+
+def _templates(windows: np.ndarray, angle_deg, mask, angles):
+    """The angles of ``angles`` that the runs of ``mask`` hold, and each one's template
+    ``[A, L, C]``: the mean window (of ``windows``, a NumPy array) of those runs at that angle."""
+    present = np.array([a for a in angles if np.any(mask & (angle_deg == a))])
+    return present, jnp.asarray(np.stack([windows[mask & (angle_deg == a)].mean(0) for a in present]))
 
 
 def summarise_errors(errors, angle_deg) -> dict:
@@ -306,16 +351,15 @@ def off_grid_errors(windows, angle_deg, contact=None) -> dict:
     angles = np.unique(angle_deg)
     if len(angles) < 3:
         raise ValueError(f"angle_deg: off-grid tests need at least 3 angles, got {len(angles)}")
-    train = np.array([a for a in angles[::2] if np.any(contact & (angle_deg == a))])
+    trained = np.isin(angle_deg, angles[::2]) & contact
+    train, templates = _templates(np.asarray(windows), angle_deg, trained, angles[::2])
     held = angles[1::2]
-    templates = jnp.stack([jnp.mean(windows[np.flatnonzero(contact & (angle_deg == a))], 0) for a in train])
     test = np.flatnonzero(np.isin(angle_deg, held))
     errors = template_errors(windows[test], templates)
     truth = angle_deg[test]
-    trained = np.flatnonzero(np.isin(angle_deg, train) & contact)
-    model = fit_angle_regression(windows[trained], angle_deg[trained])
-    posterior = fit_angle_posterior(windows[trained], angle_deg[trained], range_deg=(angles[0], angles[-1]))
+    model = fit_angle_regression(windows, angle_deg, mask=trained)
+    posterior = fit_angle_posterior(windows, angle_deg, range_deg=(angles[0], angles[-1]), mask=trained)
     return {"paper": classify_paper(errors, train) - truth,
             "interpolated": classify_interpolated(windows[test], templates, train) - truth,
-            "regression": predict_angle(model, windows[test]) - truth,
-            "posterior": predict_angle_posterior(posterior, windows[test])[0] - truth}
+            "regression": predict_angle(model, windows)[test] - truth,
+            "posterior": predict_angle_posterior(posterior, windows)[0][test] - truth}
