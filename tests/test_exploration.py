@@ -2,6 +2,7 @@
 information of a whisk, the pose graph and the closed loop."""
 
 import math
+from collections import deque
 
 import jax
 import jax.numpy as jnp
@@ -177,6 +178,63 @@ def test_pose_graph_never_enters_or_crosses_a_table(table_tops_block):
     assert towards is not None and not blocked[towards]
 
 
+def test_frontier_pull_is_the_discounted_value_beyond_the_next_move():
+    """One pose of value 1: a position ``d`` moves from it is pulled by
+    ``discount^(d - 1)`` (its next move gets one move nearer), 1 within a move, and
+    0 where it cannot be reached; a blocked pose's value does not count."""
+    arena = _two_tables()
+    poses = pose_grid(arena, 10, 10, 4)
+    graph = PoseGraph(arena, poses, ROBOT, step=1)
+    target = int(np.flatnonzero(~graph.blocked)[37])
+    value = np.zeros(len(poses))
+    value[target] = 1.0
+    pull = graph.frontier_pull(value, 0.5)
+    moves = {int(graph.position[target]): 0}  # breadth-first distances to the target's position
+    queue = deque(moves)
+    while queue:
+        i = queue.popleft()
+        for j in graph.moves[i]:
+            if j not in moves:
+                moves[j] = moves[i] + 1
+                queue.append(j)
+    expected = np.array([0.5 ** max(moves[i] - 1, 0) if i in moves else 0.0 for i in range(len(graph.centres))])
+    # Moves are symmetric between free positions, so distances from the target are distances to it.
+    free = np.zeros(len(graph.centres), bool)
+    free[graph.position[~graph.blocked]] = True
+    np.testing.assert_allclose(pull[free], expected[free])
+    assert len(moves) > 20 and max(moves.values()) >= 4
+    value[np.flatnonzero(graph.blocked)[0]] = 5.0
+    np.testing.assert_allclose(graph.frontier_pull(value, 0.5)[free], expected[free])
+
+
+def test_unexplored_space_is_kept_up_to_date_near_the_robot():
+    """The corrected policy's frontier keeps each pose's information from unexplored
+    space, recomputing it only near the robot: after whisks along a path it equals the
+    value recomputed for every pose, and the path's poses have lost some."""
+    from tactile_bb.exploration.loop import FAR, NEAREST_WALLS, _unseen_information
+
+    settings = ExploreSettings.fast()
+    explorer = Explorer(_two_tables(), "realistic", 0, settings)
+    poses, mapper, graph = explorer.mapper.poses, explorer.mapper, explorer.graph
+    assert explorer.max_refresh < len(poses)
+    no_walls = jnp.full((NEAREST_WALLS, 4), FAR)
+    visited = np.zeros(len(poses), bool)
+    current = graph.start(jax.random.key(0))
+    for _ in range(4):
+        visited[current] = True
+        explorer._frontier(current, visited, mapper.free_space_of(visited), no_walls)
+        current = int(graph.candidates(current, visited)[-1])
+    everyone = []
+    for start in range(0, len(poses), explorer.max_refresh):
+        chunk = np.arange(start, start + explorer.max_refresh) % len(poses)
+        value, _ = _unseen_information(explorer.prediction_robot, jnp.zeros(2), jnp.asarray(poses[chunk]), no_walls,
+                                       mapper.free_space_of(visited), settings.leg_density)
+        everyone.append(np.asarray(value))
+    everyone = np.concatenate(everyone)[: len(poses)]
+    np.testing.assert_allclose(explorer._unseen, everyone, rtol=1e-5, atol=1e-6)
+    assert np.all(everyone[visited] < everyone.max() - 0.1)  # a whisked pose's own space is explored
+
+
 def test_poses_to_reach():
     assert poses_to_reach([0.0, 0.5, None, 0.8], 0.8) == 4
     assert poses_to_reach([0.0, 0.5], 0.8) is None
@@ -189,6 +247,8 @@ def test_settings_are_checked():
         ExploreSettings(hot_beta=0.0)
     with pytest.raises(ValueError, match="leg_density"):
         ExploreSettings(leg_density=float("nan"))
+    with pytest.raises(ValueError, match="frontier_discount"):
+        ExploreSettings(frontier_discount=1.0)
 
 
 def _check_closed_loop(policies):

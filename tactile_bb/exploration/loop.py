@@ -19,7 +19,9 @@ next pose among the reachable ones not yet visited:
   (``occupancy.paper_entropy_change``); the heading at random;
 - ``corrected``: the expected information of each candidate whisk over the fused
   map's beta = 1 samples, free space and unexplored space included
-  (``information.whisk_information``).
+  (``information.whisk_information``), plus what lies beyond the move: the
+  unexplored space of the unvisited poses, discounted per move needed to reach them
+  (``frontier_discount``, ``PoseGraph.frontier_pull``).
 
 When every reachable pose has been visited, each policy drives one step along the
 shortest path to the nearest unvisited pose. A decision costs one update of the map
@@ -34,13 +36,15 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from tactile_bb.exported import exported_jit
 from tactile_bb.exploration.information import FAR, predicted_touches, unseen_areas, whisk_information, world_legs
-from tactile_bb.exploration.occupancy import foveal_cells, leg_present, paper_entropy_change, table_occupancy
+from tactile_bb.exploration.occupancy import (binary_entropy, foveal_cells, leg_present, paper_entropy_change,
+                                              table_occupancy)
 from tactile_bb.inference.fused import FusedProblem, run_fused
 from tactile_bb.mapping.fused import FusedMapper, FusedSettings, fused_config
 from tactile_bb.sim.arena import Arena
@@ -69,7 +73,9 @@ class ExploreSettings:
     (six 4-legged tables in a 30 x 30 dm arena, the random arenas' density); the
     whisks are predicted with ``prediction_sweep_samples`` angles per sweep.
     ``table_tops_block`` makes table tops obstacles too; by default, as on the
-    paper's pose grid, the robot fits under a table top and only legs block it."""
+    paper's pose grid, the robot fits under a table top and only legs block it.
+    ``frontier_discount`` (per move, in [0, 1)) weighs what the ``corrected`` policy
+    could see beyond its next move (``frontier_pull``); 0 makes it greedy."""
 
     num_poses: int = 200
     step: int = 1
@@ -81,6 +87,7 @@ class ExploreSettings:
     leg_density: float = 24 / 900
     prediction_sweep_samples: int = 9
     table_tops_block: bool = False
+    frontier_discount: float = 0.9
 
     def __post_init__(self):
         for name in ("num_poses", "step", "hot_steps", "prediction_sweep_samples"):
@@ -92,6 +99,8 @@ class ExploreSettings:
         for name in ("foveal_half_width", "foveal_resolution"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExploreSettings.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.frontier_discount < 1:
+            raise ValueError(f"ExploreSettings.frontier_discount must lie in [0, 1), got {self.frontier_discount}")
         if not (self.leg_density >= 0 and math.isfinite(self.leg_density)):
             raise ValueError(f"ExploreSettings.leg_density must be finite and >= 0, got {self.leg_density}")
 
@@ -161,6 +170,23 @@ class PoseGraph:
             near = np.flatnonzero(np.all(np.abs(self.centres - c) <= limit, -1) & free_position)
             self.moves.append([int(j) for j in near
                                if j == i or (free_position[i] and path_clear(arena, c, self.centres[j], robot, table_tops_block))])
+        width = max(len(m) for m in self.moves)
+        # [positions, width]: each position's moves, padded with the position itself.
+        self.neighbours = np.array([m + [i] * (width - len(m)) for i, m in enumerate(self.moves)], int)
+
+    def frontier_pull(self, value: np.ndarray, discount: float) -> np.ndarray:
+        """``[positions]``: the largest ``discount^d * value[q]`` over the poses ``q``
+        (``value [P]``) that a position reaches in ``d + 1`` moves: what lies beyond
+        its next move, discounted by the moves it costs to reach."""
+        best = np.zeros(len(self.centres))
+        np.maximum.at(best, self.position, np.where(self.blocked, 0.0, value))
+        reach = best.copy()
+        for _ in range(len(self.centres)):  # value iteration: converges within the graph's diameter
+            grown = np.maximum(best, discount * reach[self.neighbours].max(1))
+            if np.array_equal(grown, reach):
+                break
+            reach = grown
+        return reach[self.neighbours].max(1)
 
     def candidates(self, current: int, visited: np.ndarray) -> np.ndarray:
         """Unvisited, unblocked poses one move from pose ``current``."""
@@ -222,6 +248,11 @@ NEAREST_LEGS = 48
 NEAREST_WALLS = 48
 
 
+# dm beyond twice a whisker's reach: more than a free-space cell's diagonal (the
+# fused map's cells are 0.05 dm), within which a whisk's free cells may spill.
+REFRESH_MARGIN = 0.25
+
+
 def _nearest(points: jnp.ndarray, centre: jnp.ndarray, count: int):
     """Indices ``[..., count]`` of the ``count`` points ``[..., N, 2]`` nearest ``centre``
     and the distance of the first one left out (inf when none is)."""
@@ -252,6 +283,18 @@ def _corrected_scores(robot: Robot, centre, poses, table_pose, table_active, leg
 
 
 @exported_jit
+def _unseen_information(robot: Robot, centre, poses, walls, seen, leg_density):
+    """``[A]`` the information (nats) of each pose's whisk from the prior's objects in
+    space no whisker has swept alone (``whisk_information`` without the map's
+    samples), the wall pieces nearest ``centre`` occluding; and how many pieces within
+    reach were left out, as ``_corrected_scores`` counts them."""
+    reach = jnp.max(jnp.linalg.norm(poses[:, :2] - centre, axis=-1)) + robot.radius + robot.whisker_length
+    wall_index, wall_left_out = _nearest((walls[:, :2] + walls[:, 2:]) / 2, centre, NEAREST_WALLS)
+    p_unseen = 1.0 - jnp.exp(-leg_density * unseen_areas(robot, poses, seen, walls[wall_index]))
+    return jnp.sum(binary_entropy(p_unseen), -1), jnp.sum(wall_left_out <= reach + 0.6)
+
+
+@exported_jit
 def _paper_scores(cells, centres, table_pose, table_active, leg_pose, leg_active, table_size, leg_width, radius):
     occupied = table_occupancy(cells, table_pose, table_active, table_size, leg_width)
     state = leg_present(centres, leg_pose, leg_active, radius)
@@ -277,13 +320,27 @@ class Explorer:
         self.graph = PoseGraph(arena, self.mapper.poses, robot, settings.step, settings.table_tops_block)
         self.max_candidates = max(len(m) for m in self.graph.moves) * int(np.max(np.bincount(self.graph.position)))
         self.truncated = 0  # samples whose whisk prediction left out an object within reach
+        # A whisk frees space within reach of its pose, so it changes the unexplored
+        # space of the poses within twice that (and a free cell's diagonal) only.
+        self.refresh_distance = 2 * (robot.radius + robot.whisker_length) + REFRESH_MARGIN
+        one_per_position = np.unique(self.graph.position, return_index=True)[1].tolist()
+        self.max_refresh = max(len(self._near(i)) for i in one_per_position)
+        self._unseen = None  # [P] each pose's information from unexplored space, kept up to date near the robot
 
     def reset(self) -> None:
         """Forget the map: a fresh mapper (the compiled programs are kept)."""
         self.mapper = FusedMapper(self.arena, self.noise, self.seed, self.settings.fused, robot=self.robot)
+        self._unseen = None
 
-    def scores(self, policy: str, key, current: int, candidates: np.ndarray) -> np.ndarray:
-        """Each candidate's score under ``policy`` (larger is chosen)."""
+    def _near(self, current: int) -> np.ndarray:
+        """The poses whose unexplored space a whisk at pose ``current`` can change."""
+        poses = self.mapper.poses
+        return np.flatnonzero(np.linalg.norm(poses[:, :2] - poses[current, :2], axis=-1) <= self.refresh_distance)
+
+    def scores(self, policy: str, key, current: int, candidates: np.ndarray, visited: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Each candidate's score under ``policy`` (larger is chosen); ``visited [P]``
+        the poses whisked so far (the candidates' own by default)."""
         s, mapper, poses = self.settings, self.mapper, self.mapper.poses
         # Drawn at one shape: a shape per number of candidates would compile each.
         k_draw, key = jax.random.split(key)
@@ -295,14 +352,22 @@ class Explorer:
             return -distance + 1e-3 * draw
         padded = _pad(candidates, self.max_candidates)
         params = mapper.params
+        if visited is None:
+            visited = np.zeros(len(poses), bool)
+            visited[current] = True
         if policy == "corrected":
             samples = _posterior_samples(mapper, s.fused.burn_in)
+            walls = _map_walls(mapper)
             values, truncated = _corrected_scores(
                 self.prediction_robot, jnp.asarray(poses[current, :2]), jnp.asarray(poses[padded]), *samples,
-                (params.table_width, params.table_breadth), params.leg_width, _map_walls(mapper), mapper.data.free,
+                (params.table_width, params.table_breadth), params.leg_width, walls, mapper.data.free,
                 s.leg_density)
             self.truncated += int(truncated)
-            return np.asarray(values)[: len(candidates)]
+            values = np.asarray(values)[: len(candidates)]
+            if s.frontier_discount > 0:
+                beyond = self._frontier(current, visited, mapper.data.free, walls)
+                values = values + s.frontier_discount * beyond[self.graph.position[candidates]]
+            return values
         if policy == "paper":
             hot = self._hot_samples(key)
             cells = foveal_cells(jnp.asarray(poses[current, :2]), s.foveal_half_width, s.foveal_resolution)
@@ -312,6 +377,37 @@ class Explorer:
             # The paper's actions are cells: the heading is drawn at random (a tie-break).
             return values[: len(candidates)] + 1e-6 * draw
         raise ValueError(f"policy: unknown {policy!r}; choose from {POLICIES}")
+
+    def _frontier(self, current: int, visited: np.ndarray, seen, walls) -> np.ndarray:
+        """``[positions]`` the ``corrected`` policy's look beyond its next move: every
+        unvisited pose's whisk information from unexplored space alone, discounted by
+        the moves to it (``PoseGraph.frontier_pull``). Greedy information sees only the
+        next move's whisks, and where those have been swept it picks among near-zero
+        scores, so the robot dithers in explored space; the pull draws it to the
+        nearest unexplored space instead.
+
+        Only the poses near the robot are recomputed (``_near``, at one padded shape):
+        elsewhere the unexplored space has not changed since the robot was last near,
+        and before that it is the whole sweep (the value of a pose with nothing swept
+        and no walls). Wall pieces the map finds or drops far from the robot reach a
+        pose's value when the robot comes near it again. ``seen`` is the free space
+        swept so far and ``walls [N, 4]`` the map's wall pieces."""
+        s, poses = self.settings, self.mapper.poses
+        if seen.resolution * math.sqrt(2) > REFRESH_MARGIN:
+            raise ValueError(f"seen: free-space cells of {seen.resolution} dm are coarser than the frontier's "
+                             f"refresh margin ({REFRESH_MARGIN} dm) allows")
+        near = self._near(current)
+        padded = jnp.asarray(poses[_pad(near, self.max_refresh)])
+        centre = jnp.asarray(poses[current, :2])
+        if self._unseen is None:
+            blank = eqx.tree_at(lambda f: f.free, seen, jnp.zeros_like(seen.free))
+            nothing, _ = _unseen_information(self.prediction_robot, centre, padded,
+                                             jnp.full((NEAREST_WALLS, 4), FAR), blank, s.leg_density)
+            self._unseen = np.full(len(poses), float(nothing[0]))
+        value, truncated = _unseen_information(self.prediction_robot, centre, padded, walls, seen, s.leg_density)
+        self.truncated += int(truncated)
+        self._unseen[near] = np.asarray(value)[: len(near)]
+        return self.graph.frontier_pull(np.where(visited, 0.0, self._unseen), s.frontier_discount)
 
     def _hot_samples(self, key):
         """The paper's high-temperature phase from the chains' states: every rung at
@@ -355,7 +451,7 @@ class Explorer:
             t2 = time.perf_counter()
             candidates = self.graph.candidates(current, visited)
             if len(candidates):
-                values = self.scores(policy, jax.random.fold_in(k_policy, n), current, candidates)
+                values = self.scores(policy, jax.random.fold_in(k_policy, n), current, candidates, visited)
                 current = int(candidates[int(np.argmax(values))])
             else:
                 towards = self.graph.step_towards_unvisited(current, visited)
