@@ -109,6 +109,11 @@ def whisk_information(touched: Bool[Array, "S A W"], unseen_area: Float[Array, "
         raise ValueError(f"leg_density must be finite and >= 0, got {leg_density}")
     s = touched.shape[0]
     weights = jnp.full(s, 1.0 / s) if weights is None else weights
-    p_unseen = 1.0 - jnp.exp(-leg_density * unseen_area)
     misses = jnp.einsum("saw,s->aw", (~touched).astype(weights.dtype), weights)
-    return outcome_entropy(touched, weights) + jnp.sum(misses * binary_entropy(p_unseen), -1)
+    return outcome_entropy(touched, weights) + jnp.sum(misses * unseen_entropy(unseen_area, leg_density), -1)
+
+
+def unseen_entropy(unseen_area: Float[Array, "A W"], leg_density: float) -> Float[Array, "A W"]:
+    """Each whisker's outcome entropy (nats) from the prior's objects alone: Poisson
+    with ``leg_density`` legs per dm^2 in its ``unseen_area`` (dm^2)."""
+    return binary_entropy(1.0 - jnp.exp(-leg_density * unseen_area))

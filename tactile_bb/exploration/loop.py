@@ -42,9 +42,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from tactile_bb.exported import exported_jit
-from tactile_bb.exploration.information import FAR, predicted_touches, unseen_areas, whisk_information, world_legs
-from tactile_bb.exploration.occupancy import (binary_entropy, foveal_cells, leg_present, paper_entropy_change,
-                                              table_occupancy)
+from tactile_bb.exploration.information import (FAR, predicted_touches, unseen_areas, unseen_entropy,
+                                                whisk_information, world_legs)
+from tactile_bb.exploration.occupancy import foveal_cells, leg_present, paper_entropy_change, table_occupancy
 from tactile_bb.inference.fused import FusedProblem, run_fused
 from tactile_bb.mapping.fused import FusedMapper, FusedSettings, fused_config
 from tactile_bb.sim.arena import Arena
@@ -263,6 +263,14 @@ def _nearest(points: jnp.ndarray, centre: jnp.ndarray, count: int):
     return index[..., :count], left_out
 
 
+def _nearest_walls(walls, centre, reach):
+    """The ``NEAREST_WALLS`` wall pieces ``[N, 4]`` nearest ``centre`` (by midpoint), and
+    how many within ``reach`` were left out."""
+    index, left_out = _nearest((walls[:, :2] + walls[:, 2:]) / 2, centre, NEAREST_WALLS)
+    # A wall piece is 1.2 dm long: its midpoint may lie that much farther than its end.
+    return walls[index], jnp.sum(left_out <= reach + 0.6)
+
+
 @exported_jit
 def _corrected_scores(robot: Robot, centre, poses, table_pose, table_active, leg_pose, leg_active, table_size, leg_width,
                       walls, seen, leg_density):
@@ -273,13 +281,10 @@ def _corrected_scores(robot: Robot, centre, poses, table_pose, table_active, leg
     leg_index, leg_left_out = _nearest(legs[..., :2], centre, NEAREST_LEGS)
     legs = jnp.take_along_axis(legs, leg_index[..., None], 1)
     active = jnp.take_along_axis(active, leg_index, 1)
-    wall_index, wall_left_out = _nearest((walls[:, :2] + walls[:, 2:]) / 2, centre, NEAREST_WALLS)
-    near_walls = walls[wall_index]
+    near_walls, walls_left_out = _nearest_walls(walls, centre, reach)
     touched = predicted_touches(robot, poses, legs, active, leg_width, near_walls)
     information = whisk_information(touched, unseen_areas(robot, poses, seen, near_walls), leg_density)
-    # A wall piece is 1.2 dm long: its midpoint may lie that much farther than its end.
-    truncated = jnp.sum(leg_left_out <= reach) + jnp.sum(wall_left_out <= reach + 0.6)
-    return information, truncated
+    return information, jnp.sum(leg_left_out <= reach) + walls_left_out
 
 
 @exported_jit
@@ -287,11 +292,10 @@ def _unseen_information(robot: Robot, centre, poses, walls, seen, leg_density):
     """``[A]`` the information (nats) of each pose's whisk from the prior's objects in
     space no whisker has swept alone (``whisk_information`` without the map's
     samples), the wall pieces nearest ``centre`` occluding; and how many pieces within
-    reach were left out, as ``_corrected_scores`` counts them."""
+    reach were left out (``_nearest_walls``)."""
     reach = jnp.max(jnp.linalg.norm(poses[:, :2] - centre, axis=-1)) + robot.radius + robot.whisker_length
-    wall_index, wall_left_out = _nearest((walls[:, :2] + walls[:, 2:]) / 2, centre, NEAREST_WALLS)
-    p_unseen = 1.0 - jnp.exp(-leg_density * unseen_areas(robot, poses, seen, walls[wall_index]))
-    return jnp.sum(binary_entropy(p_unseen), -1), jnp.sum(wall_left_out <= reach + 0.6)
+    near_walls, walls_left_out = _nearest_walls(walls, centre, reach)
+    return jnp.sum(unseen_entropy(unseen_areas(robot, poses, seen, near_walls), leg_density), -1), walls_left_out
 
 
 @exported_jit
@@ -340,7 +344,7 @@ class Explorer:
     def scores(self, policy: str, key, current: int, candidates: np.ndarray, visited: np.ndarray | None = None
                ) -> np.ndarray:
         """Each candidate's score under ``policy`` (larger is chosen); ``visited [P]``
-        the poses whisked so far (the candidates' own by default)."""
+        the poses whisked so far (only ``current`` by default)."""
         s, mapper, poses = self.settings, self.mapper, self.mapper.poses
         # Drawn at one shape: a shape per number of candidates would compile each.
         k_draw, key = jax.random.split(key)
