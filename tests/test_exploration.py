@@ -235,6 +235,47 @@ def test_unexplored_space_is_kept_up_to_date_near_the_robot():
     assert np.all(everyone[visited] < everyone.max() - 0.1)  # a whisked pose's own space is explored
 
 
+def test_corrected_scores_are_the_whisk_information_plus_the_frontier_pull():
+    """The ``corrected`` policy's one program (samples after burn-in, the best chain's
+    wall pieces, whisk information, unexplored space near the robot) scores what its
+    parts give computed one by one."""
+    from tactile_bb.exploration.loop import _corrected_scores, _pad
+
+    settings = ExploreSettings.fast()
+    explorer = Explorer(_two_tables(), "realistic", 0, settings)
+    mapper, graph, poses = explorer.mapper, explorer.graph, explorer.mapper.poses
+    current = graph.start(jax.random.key(0))
+    visited = np.zeros(len(poses), bool)
+    for _ in range(3):
+        visited[current] = True
+        mapper.update_visited(visited)
+        candidates = graph.candidates(current, visited)
+        got = explorer.scores("corrected", jax.random.key(1), current, candidates, visited)
+        run = mapper.run
+        labels, lj = np.asarray(run.state_of_rung), np.asarray(run.states.log_joint)
+        rows = labels[0] * labels.shape[1] + np.arange(labels.shape[1])  # the beta = 1 chains
+        best = rows[int(np.argmax(lj[rows]))]
+        pose, active = np.asarray(run.states.wall_pose[best]), np.asarray(run.states.wall_active[best])
+        half = mapper.model.wall_length / 2 * np.stack([-np.sin(pose[:, 2]), np.cos(pose[:, 2])], -1)
+        walls = jnp.asarray(np.where(active[:, None], np.concatenate([pose[:, :2] - half, pose[:, :2] + half], -1), 1e4))
+        start = int(settings.fused.burn_in * run.samples.table_active.shape[0])
+        flat = lambda x: jnp.asarray(np.asarray(x)[start:].reshape((-1,) + x.shape[2:]))
+        samples = [flat(x) for x in (run.samples.table_pose, run.samples.table_active, run.samples.leg_pose,
+                                     run.samples.leg_active)]
+        params = mapper.params
+        information, _ = _corrected_scores(explorer.prediction_robot, jnp.asarray(poses[current, :2]),
+                                           jnp.asarray(poses[_pad(candidates, explorer.max_candidates)]), *samples,
+                                           (params.table_width, params.table_breadth), params.leg_width, walls,
+                                           mapper.data.free, settings.leg_density)
+        unseen_before = explorer._unseen.copy()
+        pull = explorer._frontier(current, visited, mapper.data.free, walls)  # recomputes the same poses near the robot
+        np.testing.assert_allclose(explorer._unseen, unseen_before, rtol=1e-5, atol=1e-6)
+        want = np.asarray(information)[: len(candidates)] + settings.frontier_discount * pull[graph.position[candidates]]
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+        current = int(candidates[int(np.argmax(got))])
+    assert np.ptp(got) > 0
+
+
 def test_poses_to_reach():
     assert poses_to_reach([0.0, 0.5, None, 0.8], 0.8) == 4
     assert poses_to_reach([0.0, 0.5], 0.8) is None

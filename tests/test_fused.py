@@ -227,6 +227,26 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
     assert permuted, "the swaps left every state at its first rung in every run: the check would not see a wrong order"
 
 
+def test_steps_grouped_between_swaps_are_the_steps_one_by_one(scene_runs):
+    # Where the swaps divide a record (20 steps, a swap check every 10), the run moves
+    # in groups of 10 steps that end with the swap check: the numbers of a run that
+    # checks after every step, bit for bit.
+    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
+    model, data = _scene()
+    problem = F.FusedProblem(model, data)
+    config = fused_config(settings).for_model(model)
+    empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, PARAMS)
+    states = F.initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
+    ladder = jnp.asarray(geometric_ladder(settings.num_rungs, 0.5))
+    one_by_one = F.run_jit(jax.random.key(1), problem, states, ladder, 60, 20, 10, config, group=1)
+    grouped = scene_runs["unswept"]
+    assert float(np.sum(grouped.stats.swap_attempts)) > 0 and float(np.sum(grouped.stats.swap_accepts)) > 0
+    for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(one_by_one), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="group"):
+        F.run_jit(jax.random.key(1), problem, states, ladder, 2, 20, 10, config, group=3)
+
+
 def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
     # The swap's side probabilities follow the reports: a leg at the wall's reports
     # (normals +y) puts its piece on its +y side; a leg far from any report, uniformly.
@@ -502,6 +522,47 @@ def test_incremental_map_equals_the_batch_map_in_distribution():
         b = np.array([m[score] for m in incremental])
         spread = max(a.std() + b.std(), 0.02 if score == "f1" else 0.01)
         assert abs(a.mean() - b.mean()) <= 2 * spread, (score, a, b)
+
+
+def test_arena_data_bins_in_index_order_and_keeps_its_reports():
+    # Every cell lists its shapelets in index order, the first ``capacity`` of them (the
+    # rest are counted as overflow, with those off the grid); data for another mask
+    # over the same reports keeps their device arrays and equals data built afresh.
+    rng = np.random.default_rng(0)
+    xy, theta = rng.normal(2.0, 2.5, (500, 2)), rng.uniform(-np.pi, np.pi, 500)
+    mask = rng.uniform(size=500) < 0.7
+    free = rasterise_free_space(np.zeros((0, 2)), np.zeros((0, 2)), DOMAIN)
+    data, overflow = arena_data(xy, theta, mask, free, DOMAIN, 1.0, capacity=3)
+    cells = np.asarray(data.grid.cells)
+    ij = np.floor((xy - np.asarray(data.grid.origin)) / 1.0).astype(int)
+    inside = mask & (ij >= 0).all(-1) & (ij < np.array(cells.shape[:2])).all(-1)
+    want, kept = np.full(cells.shape, -1), 0
+    for s in np.flatnonzero(inside):
+        slots = want[ij[s, 0], ij[s, 1]]
+        if (slots < 0).any():
+            slots[np.flatnonzero(slots < 0)[0]] = s
+            kept += 1
+    np.testing.assert_array_equal(cells, want)
+    assert overflow == mask.sum() - kept and kept < inside.sum() < mask.sum()
+    again, _ = arena_data(xy, theta, ~mask, free, DOMAIN, 1.0, capacity=3, base=data.shapelets)
+    fresh, _ = arena_data(xy, theta, ~mask, free, DOMAIN, 1.0, capacity=3)
+    for a, b in zip(jax.tree.leaves(again), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert again.shapelets.xy is data.shapelets.xy
+    with pytest.raises(ValueError, match="base"):
+        arena_data(xy[:10], theta[:10], mask[:10], free, DOMAIN, 1.0, base=data.shapelets)
+
+
+def test_a_raster_grown_in_place_leaves_the_ones_sent_before_alone():
+    host = np.array(rasterise_free_space(np.zeros((0, 2)), np.zeros((0, 2)), DOMAIN).free)
+    first = rasterise_free_space(np.array([[0.0, 0.0]]), np.array([[2.0, 0.0]]), DOMAIN, into=host)
+    before = np.array(first.free)
+    second = rasterise_free_space(np.array([[0.0, 4.0]]), np.array([[2.0, 4.0]]), DOMAIN, into=host)
+    np.testing.assert_array_equal(np.asarray(first.free), before)  # not aliased by the host raster
+    np.testing.assert_array_equal(np.asarray(second.free), host)
+    assert np.asarray(second.free).sum() > before.sum() > 0
+    with pytest.raises(ValueError, match="into"):
+        rasterise_free_space(np.zeros((0, 2)), np.zeros((0, 2)), DOMAIN, into=np.zeros((3, 3), bool))
 
 
 def test_the_mappers_free_space_follows_the_poses_it_is_given():

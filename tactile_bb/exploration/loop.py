@@ -46,7 +46,7 @@ from tactile_bb.exploration.information import (FAR, predicted_touches, unseen_a
                                                 whisk_information, world_legs)
 from tactile_bb.exploration.occupancy import foveal_cells, leg_present, paper_entropy_change, table_occupancy
 from tactile_bb.inference.fused import FusedProblem, run_fused
-from tactile_bb.mapping.fused import FusedMapper, FusedSettings, fused_config
+from tactile_bb.mapping.fused import FusedMapper, FusedSettings
 from tactile_bb.sim.arena import Arena
 from tactile_bb.sim.contacts import Robot
 
@@ -221,22 +221,21 @@ class PoseGraph:
         return int(ok[int(jax.random.randint(key, (), 0, len(ok)))])
 
 
-def _posterior_samples(mapper: FusedMapper, burn_in: float):
-    """The last update's beta = 1 samples after burn-in, flattened ``[S, ...]``."""
-    samples = mapper.run.samples
-    start = int(burn_in * samples.table_active.shape[0])
+def _posterior_samples(samples, start: int):
+    """The beta = 1 samples of a run (``FusedSamples``) from record ``start`` on,
+    flattened ``[S, ...]``."""
     flat = lambda x: x[start:].reshape((-1,) + x.shape[2:])
     return flat(samples.table_pose), flat(samples.table_active), flat(samples.leg_pose), flat(samples.leg_active)
 
 
-def _map_walls(mapper: FusedMapper) -> jnp.ndarray:
-    """``[max_walls, 4]`` the wall pieces of the best beta = 1 chain as segments, the
-    inactive ones far away (a fixed shape: one compilation for the loop)."""
-    states, labels = mapper.run.states, np.asarray(mapper.run.state_of_rung)
-    rows = labels[0] * labels.shape[1] + np.arange(labels.shape[1])
-    best = rows[int(np.argmax(np.asarray(states.log_joint)[rows]))]
+def _map_walls(states, state_of_rung, wall_length: float) -> jnp.ndarray:
+    """``[max_walls, 4]`` the wall pieces of a run's best beta = 1 chain (``states``, its
+    ``state_of_rung``) as segments, the inactive ones far away (a fixed shape: one
+    compilation for the loop)."""
+    rows = state_of_rung[0] * state_of_rung.shape[1] + jnp.arange(state_of_rung.shape[1])
+    best = rows[jnp.argmax(states.log_joint[rows])]
     pose, active = states.wall_pose[best], states.wall_active[best]
-    half = mapper.model.wall_length / 2 * jnp.stack([-jnp.sin(pose[:, 2]), jnp.cos(pose[:, 2])], -1)
+    half = wall_length / 2 * jnp.stack([-jnp.sin(pose[:, 2]), jnp.cos(pose[:, 2])], -1)
     ends = jnp.concatenate([pose[:, :2] - half, pose[:, :2] + half], -1)
     return jnp.where(active[:, None], ends, FAR)
 
@@ -296,6 +295,23 @@ def _unseen_information(robot: Robot, centre, poses, walls, seen, leg_density):
     reach = jnp.max(jnp.linalg.norm(poses[:, :2] - centre, axis=-1)) + robot.radius + robot.whisker_length
     near_walls, walls_left_out = _nearest_walls(walls, centre, reach)
     return jnp.sum(unseen_entropy(unseen_areas(robot, poses, seen, near_walls), leg_density), -1), walls_left_out
+
+
+@exported_jit
+def _corrected_decision(robot: Robot, centre, poses, near_poses, samples, start: int, table_size, leg_width, states,
+                        state_of_rung, wall_length: float, seen, leg_density):
+    """The ``corrected`` policy's device work in one program (one dispatch, one wait):
+    the whisk information of the candidates ``poses`` over the samples from record
+    ``start`` on, and the unexplored-space information of ``near_poses`` (None: not
+    wanted), both with the best chain's wall pieces; and how many objects within reach
+    were left out."""
+    walls = _map_walls(states, state_of_rung, wall_length)
+    information, truncated = _corrected_scores(robot, centre, poses, *_posterior_samples(samples, start), table_size,
+                                               leg_width, walls, seen, leg_density)
+    if near_poses is None:
+        return information, None, truncated
+    unseen, walls_left_out = _unseen_information(robot, centre, near_poses, walls, seen, leg_density)
+    return information, unseen, truncated + walls_left_out
 
 
 @exported_jit
@@ -360,16 +376,21 @@ class Explorer:
             visited = np.zeros(len(poses), bool)
             visited[current] = True
         if policy == "corrected":
-            samples = _posterior_samples(mapper, s.fused.burn_in)
-            walls = _map_walls(mapper)
-            values, truncated = _corrected_scores(
-                self.prediction_robot, jnp.asarray(poses[current, :2]), jnp.asarray(poses[padded]), *samples,
-                (params.table_width, params.table_breadth), params.leg_width, walls, mapper.data.free,
+            run, frontier = mapper.run, s.frontier_discount > 0
+            near = self._near(current) if frontier else None
+            near_poses = jnp.asarray(poses[_pad(near, self.max_refresh)]) if frontier else None
+            centre = jnp.asarray(poses[current, :2])
+            if frontier:
+                self._start_frontier(centre, near_poses, mapper.data.free)
+            values, unseen, truncated = _corrected_decision(
+                self.prediction_robot, centre, jnp.asarray(poses[padded]), near_poses, run.samples,
+                int(s.fused.burn_in * run.samples.table_active.shape[0]), (params.table_width, params.table_breadth),
+                params.leg_width, run.states, run.state_of_rung, mapper.model.wall_length, mapper.data.free,
                 s.leg_density)
             self.truncated += int(truncated)
             values = np.asarray(values)[: len(candidates)]
-            if s.frontier_discount > 0:
-                beyond = self._frontier(current, visited, mapper.data.free, walls)
+            if frontier:
+                beyond = self._pulled(near, np.asarray(unseen), visited)
                 values = values + s.frontier_discount * beyond[self.graph.position[candidates]]
             return values
         if policy == "paper":
@@ -396,22 +417,34 @@ class Explorer:
         and no walls). Wall pieces the map finds or drops far from the robot reach a
         pose's value when the robot comes near it again. ``seen`` is the free space
         swept so far and ``walls [N, 4]`` the map's wall pieces."""
-        s, poses = self.settings, self.mapper.poses
-        if seen.resolution * math.sqrt(2) > REFRESH_MARGIN:
-            raise ValueError(f"seen: free-space cells of {seen.resolution} dm are coarser than the frontier's "
-                             f"refresh margin ({REFRESH_MARGIN} dm) allows")
+        poses = self.mapper.poses
         near = self._near(current)
         padded = jnp.asarray(poses[_pad(near, self.max_refresh)])
         centre = jnp.asarray(poses[current, :2])
+        self._start_frontier(centre, padded, seen)
+        value, truncated = _unseen_information(self.prediction_robot, centre, padded, walls, seen,
+                                               self.settings.leg_density)
+        self.truncated += int(truncated)
+        return self._pulled(near, np.asarray(value), visited)
+
+    def _start_frontier(self, centre, padded, seen) -> None:
+        """Every pose's unexplored-space information before any sweep, once per run (the
+        same for every pose: nothing swept, no walls; computed at ``padded``, the poses
+        near the robot)."""
+        if seen.resolution * math.sqrt(2) > REFRESH_MARGIN:
+            raise ValueError(f"seen: free-space cells of {seen.resolution} dm are coarser than the frontier's "
+                             f"refresh margin ({REFRESH_MARGIN} dm) allows")
         if self._unseen is None:
             blank = eqx.tree_at(lambda f: f.free, seen, jnp.zeros_like(seen.free))
-            nothing, _ = _unseen_information(self.prediction_robot, centre, padded,
-                                             jnp.full((NEAREST_WALLS, 4), FAR), blank, s.leg_density)
-            self._unseen = np.full(len(poses), float(nothing[0]))
-        value, truncated = _unseen_information(self.prediction_robot, centre, padded, walls, seen, s.leg_density)
-        self.truncated += int(truncated)
-        self._unseen[near] = np.asarray(value)[: len(near)]
-        return self.graph.frontier_pull(np.where(visited, 0.0, self._unseen), s.frontier_discount)
+            nothing, _ = _unseen_information(self.prediction_robot, centre, padded, jnp.full((NEAREST_WALLS, 4), FAR),
+                                             blank, self.settings.leg_density)
+            self._unseen = np.full(len(self.mapper.poses), float(nothing[0]))
+
+    def _pulled(self, near: np.ndarray, value: np.ndarray, visited: np.ndarray) -> np.ndarray:
+        """``[positions]`` the frontier pull, with the unexplored-space information of the
+        poses ``near`` now ``value`` (padded)."""
+        self._unseen[near] = value[: len(near)]
+        return self.graph.frontier_pull(np.where(visited, 0.0, self._unseen), self.settings.frontier_discount)
 
     def _hot_samples(self, key):
         """The paper's high-temperature phase from the chains' states: every rung at
@@ -421,7 +454,7 @@ class Explorer:
         problem = FusedProblem(mapper.model, mapper.data)
         rungs = s.fused.num_rungs
         run = run_fused(key, problem, mapper.states, jnp.full(rungs, s.hot_beta), s.hot_steps, 1,
-                        config=fused_config(s.fused, mapper.params))
+                        config=mapper.config)
         flat = lambda x: x.reshape((-1,) + x.shape[2:])
         samples = run.samples
         return flat(samples.table_pose), flat(samples.table_active), flat(samples.leg_pose), flat(samples.leg_active)

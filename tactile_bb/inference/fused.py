@@ -605,16 +605,22 @@ class FusedRun(eqx.Module):
     stats: FusedStats
 
 
-def _step(key, move_key, states: FusedState, problem, betas, config: FusedConfig, rows=None):
-    """One move (the type shared by every chain) for a flat batch of chains; with
-    ``rows = (ids, total)`` the chains are rows ``ids`` of a batch of ``total``, and
-    draw what those rows draw there."""
+def _step_draws(key, move_key, config: FusedConfig, num_chains: int, rows=None):
+    """What one step draws before it moves: the move type (shared by every chain) and
+    each chain's draw and acceptance keys ``[N, 2]``; with ``rows = (ids, total)`` the
+    chains are rows ``ids`` of a batch of ``total``, and get what those rows get there."""
     probs = np.asarray(config.move_probs) / sum(config.move_probs)
     move = jax.random.choice(move_key, NUM_MOVES, p=jnp.asarray(probs))
     if rows is None:
-        keys = jax.random.split(key, (betas.shape[0], 2))
+        keys = jax.random.split(key, (num_chains, 2))
     else:
         keys = jax.random.split(key, (rows[1], 2))[rows[0]]
+    return move, keys
+
+
+def _step(move, keys, states: FusedState, problem, betas, config: FusedConfig):
+    """One move of type ``move`` for a flat batch of chains, chain ``n`` drawing from
+    ``keys[n, 0]`` and accepting with ``keys[n, 1]`` (``_step_draws``)."""
     draw_keys, accept_keys = keys[:, 0], keys[:, 1]
 
     def draw(fn):
@@ -636,11 +642,12 @@ def fused_step(key: PRNGKeyArray, states: FusedState, problem: FusedProblem, bet
     """One move of a flat batch of ``N`` chains, each at its own ``betas`` (the kernel
     the tempered driver scans; the caches are not refreshed here)."""
     k_step, k_move = jax.random.split(key)
-    return _step(k_step, k_move, states, problem, betas, config.for_model(problem.model))
+    config = config.for_model(problem.model)
+    return _step(*_step_draws(k_step, k_move, config, betas.shape[0]), states, problem, betas, config)
 
 
 def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: int, thin: int, swap_every: int,
-         config: FusedConfig, first_ladder=None, num_ladders: int | None = None):
+         config: FusedConfig, first_ladder=None, num_ladders: int | None = None, group: int | None = None):
     R, C = ladder.shape[0], states.log_joint.shape[0] // ladder.shape[0]
     N = R * C
     labels = jnp.broadcast_to(jnp.arange(R)[:, None], (R, C)).astype(jnp.int32)
@@ -651,22 +658,42 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         rows, columns = (global_rows.reshape(N), R * num_ladders), (first_ladder, num_ladders)
     flat_refresh = jax.vmap(lambda s: refresh(problem, s, config))
 
-    def inner(carry, inputs):
-        states, labels, stats, t = carry
-        k_step, k_move, k_swap = jax.random.split(inputs, 3)
-        betas = ladder[rung_of_state(labels)].reshape(N).astype(states.log_joint.dtype)
-        states, info = _step(k_step, k_move, states, problem, betas, config, rows)
+    def step_draws(k):  # step t's draws from its key
+        k_step, k_move, k_swap = jax.random.split(k, 3)
+        return *_step_draws(k_step, k_move, config, N, rows), k_swap
+
+    # The swaps come every swap_every steps: where those divide a record, a record's
+    # steps run in groups that end with one, and the rungs' temperatures are read once
+    # per group (the same numbers as a swap check after every step, with fewer small
+    # kernels a step on a GPU); otherwise every step is a group of one (``group``
+    # chooses, for the tests).
+    group = (swap_every if thin % swap_every == 0 else 1) if group is None else group
+    if thin % group or swap_every % group:
+        raise ValueError(f"group: {group} steps must divide thin ({thin}) and swap_every ({swap_every})")
+
+    def moves(carry, inputs):  # one step of a group: the chains' move, no swap
+        states, stats, betas = carry
+        states, info = _step(*inputs, states, problem, betas, config)
         one_hot = jax.nn.one_hot(info.move, NUM_MOVES)
-        due_swap = (t % swap_every) == swap_every - 1
-        new_labels, acc, att = swap_rungs(k_swap, states.log_joint.reshape(R, C), labels, ladder, (t // swap_every) % 2,
-                                          columns)
-        labels = jnp.where(due_swap, new_labels, labels)
         stats = FusedStats(stats.proposed + jnp.sum(one_hot, 0), stats.valid + jnp.sum(one_hot * info.valid[:, None], 0),
                            stats.accepted + jnp.sum(one_hot * info.accepted[:, None], 0),
-                           stats.overflow + jnp.sum(info.overflow),
-                           stats.swap_accepts + jnp.where(due_swap, jnp.sum(acc, -1), 0),
-                           stats.swap_attempts + jnp.where(due_swap, att * C, 0))
-        return (states, labels, stats, t + 1), None
+                           stats.overflow + jnp.sum(info.overflow), stats.swap_accepts, stats.swap_attempts)
+        return (states, stats, betas), None
+
+    def inner(carry, inputs):  # a group of steps, then the swap check of its last step
+        states, labels, stats, t = carry
+        move, keys, k_swap = inputs
+        betas = ladder[rung_of_state(labels)].reshape(N).astype(states.log_joint.dtype)
+        (states, stats, _), _ = jax.lax.scan(moves, (states, stats, betas), (move, keys))
+        last = t + group - 1
+        due_swap = (last % swap_every) == swap_every - 1
+        new_labels, acc, att = swap_rungs(k_swap[-1], states.log_joint.reshape(R, C), labels, ladder,
+                                          (last // swap_every) % 2, columns)
+        labels = jnp.where(due_swap, new_labels, labels)
+        stats = eqx.tree_at(lambda z: (z.swap_accepts, z.swap_attempts), stats,
+                            (stats.swap_accepts + jnp.where(due_swap, jnp.sum(acc, -1), 0),
+                             stats.swap_attempts + jnp.where(due_swap, att * C, 0)))
+        return (states, labels, stats, t + group), None
 
     # The exact refresh runs between records, where steps t - thin .. t - 1 crossed a
     # multiple of refresh_every: a cond inside every step would pass the caches, O(S)
@@ -674,7 +701,10 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
     caches = lambda s: (s.cause_sums, s.leg_linked, s.log_joint)
 
     def outer(carry, k):
-        carry, _ = jax.lax.scan(inner, carry, jax.random.split(k, thin))
+        # A record's steps draw their moves and keys at once, batched: on a GPU a step
+        # is a chain of small kernels, and these are as many again (the same numbers).
+        draws = jax.vmap(step_draws)(jax.random.split(k, thin))
+        carry, _ = jax.lax.scan(inner, carry, jax.tree.map(lambda x: x.reshape((-1, group) + x.shape[1:]), draws))
         states, labels, stats, t = carry
         due = (t // config.refresh_every) > ((t - thin) // config.refresh_every)
         states = eqx.tree_at(caches, states, jax.lax.cond(due, lambda: caches(flat_refresh(states)),
@@ -693,21 +723,18 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
 
     zeros = jnp.zeros(NUM_MOVES)
     stats = FusedStats(zeros, zeros, zeros, jnp.zeros(()), jnp.zeros(max(R - 1, 0)), jnp.zeros(max(R - 1, 0)))
-    carry = (states, labels, stats, jnp.int32(0))
+    # States from another run (or another round's data) are re-evaluated against this
+    # run's data first. The final states are not: their caches carry the moves' exact
+    # changes since this refresh (and the periodic ones), and the next run refreshes
+    # them anyway (on a CPU a refresh of every shapelet costs a third of an
+    # exploration update).
+    carry = (flat_refresh(states), labels, stats, jnp.int32(0))
     carry, samples = jax.lax.scan(outer, carry, jax.random.split(key, num_samples))
     states, labels, stats, _ = carry
-    states = flat_refresh(states)
     return FusedRun(states, labels, samples, stats)
 
 
 run_jit = exported_jit(_run, name="run_fused")
-
-
-@exported_jit
-def _refresh_all(problem: FusedProblem, states: FusedState, config: FusedConfig) -> FusedState:
-    # Compiled once per shape: a jit of a fresh lambda at every call compiled anew at
-    # every round of a run and every update of the incremental map (about 3 s each).
-    return jax.vmap(lambda s: refresh(problem, s, config))(states)
 
 
 _init_fused_jit = exported_jit(init_fused)
@@ -723,17 +750,21 @@ def initial_states(problem: FusedProblem, arena: ArenaBoard, num_rungs: int, num
 # operation compiled on its own in every process (about 2 s of a second map's start).
 _broadcast_states = jax.jit(lambda state, n: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), state),
                             static_argnums=1)
-_take_rows = jax.jit(lambda states, rows: jax.tree.map(lambda x: x[rows], states))
+
+
+@jax.jit
+def _rung_major(states: FusedState, state_of_rung) -> FusedState:
+    C = state_of_rung.shape[1]
+    rows = (state_of_rung * C + jnp.arange(C)[None]).reshape(-1)
+    return jax.tree.map(lambda x: x[rows], states)
 
 
 def rung_ordered_states(run: FusedRun) -> FusedState:
     """The run's final states with row ``r * C + c`` holding rung ``r`` of ladder ``c``:
     the order ``run_fused`` reads, so that a continued run keeps every state at its
-    rung (restarting from ``run.states`` would reset the swaps' permutation)."""
-    labels = np.asarray(run.state_of_rung)
-    R, C = labels.shape
-    rows = (labels * C + np.arange(C)[None]).reshape(-1)
-    return _take_rows(run.states, jnp.asarray(rows))
+    rung (restarting from ``run.states`` would reset the swaps' permutation). On the
+    device, one program: no wait for the run to end."""
+    return _rung_major(run.states, jnp.asarray(run.state_of_rung))
 
 
 def concatenate_runs(first: FusedRun, second: FusedRun) -> FusedRun:
@@ -772,7 +803,5 @@ def run_fused(key: PRNGKeyArray, problem: FusedProblem, states: FusedState, ladd
         raise ValueError(f"first_ladder {first_ladder} and num_ladders {num_ladders}: the states' "
                          f"{n // ladder.shape[0]} ladders must be a block of the run's")
     config = config.for_model(problem.model)
-    # States from another run are re-evaluated against this run's data.
-    states = _refresh_all(problem, states, config)
     block = {} if num_ladders is None else dict(first_ladder=jnp.int32(first_ladder), num_ladders=num_ladders)
     return run_jit(key, problem, states, ladder, int(num_samples), int(thin), int(swap_every), config, **block)

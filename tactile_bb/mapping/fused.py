@@ -221,16 +221,17 @@ def arena_domain(poses: np.ndarray, robot: Robot, table_size) -> np.ndarray:
     return np.array([lo[0], hi[0], lo[1], hi[1]])
 
 
-def free_space(contacts, poses: np.ndarray, robot: Robot, domain, upto: int | None = None, which=None):
+def free_space(contacts, poses: np.ndarray, robot: Robot, domain, upto: int | None = None, which=None, into=None):
     """The free-space raster of the first ``upto`` poses (all by default), or of the
-    poses ``which`` (indices or a mask ``[P]``): every whisker's free sweep. The robot's
+    poses ``which`` (indices or a mask ``[P]``): every whisker's free sweep, marked in
+    the host raster ``into`` too if given (``rasterise_free_space``). The robot's
     body is left out: the paper's pose grid ignores obstacles, so a body may stand
     where a leg is."""
     upto = poses.shape[0] if upto is None else upto
     which = np.arange(upto) if which is None else np.asarray(which)
     # Sliced on the host: slices of device arrays compile one program per length.
     start, end = jax.tree.map(lambda x: np.asarray(x)[which], contacts).swept_segments()
-    return rasterise_free_space(start, end, domain)
+    return rasterise_free_space(start, end, domain, into=into)
 
 
 def _circular_mean_pi(theta: np.ndarray, order: int = 2) -> float:
@@ -599,7 +600,7 @@ def _check_layout(folder: Path, share: Share) -> None:
 
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
                         on_round=lambda index, rhat: None, checkpoint: Checkpoint | None = None,
-                        resume: bool = False, share: Share = Share()) -> FusedRun:
+                        resume: bool = False, share: Share = Share(), config: FusedConfig | None = None) -> FusedRun:
     """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
     so (one compiled run); ``on_round(rounds_done, rhat)`` hears of each further
     round before it runs. Round ``r`` draws from ``fold_in(key, r)`` (round 0 from
@@ -607,7 +608,7 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
     the same run. In a multi-process job (``share``) each process runs its block of
     the ladders, the stop rule reads every ladder's counts, and the run returned is
     every ladder's (``tactile_bb.mapping.ladders``); each process checkpoints its own
-    block."""
+    block. ``config`` goes to every round (``_sample``)."""
     if share.count > 1 and previous is not None:
         raise ValueError("a fused map split over processes starts afresh")
     run, held = None, 0  # the rounds this process holds
@@ -629,7 +630,7 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
         if held > rounds:
             return
         more = _sample(jax.random.fold_in(key, rounds) if rounds else key, model, data, settings,
-                       previous if run is None else rung_ordered_states(run), share)
+                       previous if run is None else rung_ordered_states(run), share, config)
         run, held = (more if run is None else concatenate_runs(run, more)), held + 1
         if checkpoint is not None:
             checkpoint.save(run, held)
@@ -662,10 +663,12 @@ def _run_like(model: ArenaModel, data, settings: FusedSettings, previous, num_la
                                  settings.thin, swap_every, config)
 
 
-def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous, share: Share = Share()) -> FusedRun:
-    """One round: of every ladder, or of this process's block of them (``share``)."""
+def _sample(key, model: ArenaModel, data, settings: FusedSettings, previous, share: Share = Share(),
+            config: FusedConfig | None = None) -> FusedRun:
+    """One round: of every ladder, or of this process's block of them (``share``), with
+    ``config`` (``fused_config`` of the settings and the model's parameters by default)."""
     problem = FusedProblem(model, data)
-    config = fused_config(settings, model.params)
+    config = fused_config(settings, model.params) if config is None else config
     first, size = block_of(share, settings.num_chains)
     if previous is None:
         empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, model.params)
@@ -709,6 +712,8 @@ class FusedMapper:
         self.noise = noise_preset(noise)
         self.params = matched_params(arena, self.noise, told_sizes=settings.table_sizes is None) if params is None else params
         self.model = settings.model(self.params)
+        # Built once: it reads the parameters back from the device, a wait per update.
+        self.config = fused_config(settings, self.params)
         key = jax.random.key(seed)
         k_sense, _ = jax.random.split(key)
         self.key = jax.random.fold_in(key, 3)
@@ -723,6 +728,7 @@ class FusedMapper:
         self.updates = 0
         self._rasterised = np.zeros(self.poses.shape[0], bool)  # poses whose sweeps the raster holds
         self._free_raster = None
+        self._free_host = None  # the same raster on the host, where new sweeps are marked
         # One capacity for every update: the fullest cell of the whole trajectory.
         self.capacity = build_grid(self.xy, self.touched.reshape(-1), self.domain, self.model.cell)[0].cells.shape[2]
 
@@ -743,9 +749,9 @@ class FusedMapper:
         self.free_space_of(visited)  # checks the mask
         mask = self.touched & visited[:, None]
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
-                             self.capacity)
+                             self.capacity, base=None if self.data is None else self.data.shapelets)
         key = jax.random.fold_in(self.key, self.updates)
-        self.run = _sample_until_mixed(key, self.model, data, self.settings, self.states)
+        self.run = _sample_until_mixed(key, self.model, data, self.settings, self.states, config=self.config)
         self.states = rung_ordered_states(self.run)
         self.data = data
         self.updates += 1
@@ -761,13 +767,12 @@ class FusedMapper:
                              f"got dtype {visited.dtype} and shape {visited.shape}")
         if (~visited & self._rasterised).any():
             self._rasterised = np.zeros_like(self._rasterised)
-            self._free_raster = None
+            self._free_raster = self._free_host = None
         fresh = visited & ~self._rasterised
         if fresh.any():
-            raster = free_space(self.contacts, self.poses, self.robot, self.domain, which=np.flatnonzero(fresh))
-            if self._free_raster is not None:
-                raster = eqx.tree_at(lambda f: f.free, raster, self._free_raster.free | raster.free)
-            self._free_raster = raster
+            self._free_raster = free_space(self.contacts, self.poses, self.robot, self.domain,
+                                           which=np.flatnonzero(fresh), into=self._free_host)
+            self._free_host = np.array(self._free_raster.free) if self._free_host is None else self._free_host
             self._rasterised = self._rasterised | visited
         return self._free_raster
 

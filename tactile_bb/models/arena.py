@@ -134,6 +134,12 @@ def build_grid(xy: np.ndarray, mask: np.ndarray, domain, cell: float, capacity: 
     rounded up to a power of two, at least 32: a shape most arenas share, so that one
     compiled run serves them. Returns the grid and how many
     shapelets did not fit (overflow: they are left out of the model)."""
+    cells, origin, overflow = _grid_cells(xy, mask, domain, cell, capacity)
+    return ShapeletGrid(jnp.asarray(cells), jnp.asarray(origin, jnp.zeros(()).dtype), float(cell)), overflow
+
+
+def _grid_cells(xy, mask, domain, cell: float, capacity: int | None):
+    """``build_grid`` on the host: the cells ``[gx, gy, capacity]``, the origin and the overflow."""
     xy, mask = np.asarray(xy, float), np.asarray(mask, bool)
     xmin, xmax, ymin, ymax = (float(v) for v in np.asarray(domain))
     origin = np.array([xmin - cell, ymin - cell])
@@ -147,16 +153,16 @@ def build_grid(xy: np.ndarray, mask: np.ndarray, domain, cell: float, capacity: 
     if capacity is None:
         capacity = max(32, 1 << max(fullest - 1, 0).bit_length())
     cells = np.full((gx * gy, capacity), -1, np.int32)
-    fill = np.zeros(gx * gy, int)
-    overflow = int(np.sum(mask & ~inside))
-    for s in np.flatnonzero(inside):
-        c = flat[s]
-        if fill[c] < capacity:
-            cells[c, fill[c]] = s
-            fill[c] += 1
-        else:
-            overflow += 1
-    return ShapeletGrid(jnp.asarray(cells.reshape(gx, gy, capacity)), jnp.asarray(origin, jnp.zeros(()).dtype), float(cell)), overflow
+    # Each cell holds its shapelets in index order, the first ``capacity`` of them: a
+    # shapelet's rank is its place in the stable sort by cell less its cell's start.
+    members = np.flatnonzero(inside)
+    by_cell = members[np.argsort(flat[members], kind="stable")]
+    cell_of = flat[by_cell]
+    rank = np.arange(len(by_cell)) - np.searchsorted(cell_of, cell_of)
+    fits = rank < capacity
+    cells[cell_of[fits], rank[fits]] = by_cell[fits]
+    overflow = int(np.sum(mask & ~inside)) + int(np.sum(~fits))
+    return cells.reshape(gx, gy, capacity), origin, overflow
 
 
 class FreeSpace(eqx.Module):
@@ -177,15 +183,19 @@ class FreeSpace(eqx.Module):
 
 
 def rasterise_free_space(segments_start: np.ndarray, segments_end: np.ndarray, domain,
-                         resolution: float = 0.05) -> FreeSpace:
-    """Free cells of every swept segment ``start [N, 2] -> end [N, 2]`` over ``domain``.
+                         resolution: float = 0.05, into: np.ndarray | None = None) -> FreeSpace:
+    """Free cells of every swept segment ``start [N, 2] -> end [N, 2]`` over ``domain``;
+    with ``into`` (a host raster of this domain and resolution) they are marked there
+    as well, so that a raster grown sweep by sweep is sent to the device once.
 
     A cell is free when a point of a segment (sampled at a quarter cell) falls in it; a free cell may thus reach up to one cell diagonal into an object
     that a whisker touched, which the interior sample points below keep clear of."""
     xmin, xmax, ymin, ymax = (float(v) for v in np.asarray(domain))
     origin = np.array([xmin, ymin])
     hx, hy = int(math.ceil((xmax - xmin) / resolution)), int(math.ceil((ymax - ymin) / resolution))
-    free = np.zeros((hx, hy), bool)
+    if into is not None and into.shape != (hx, hy):
+        raise ValueError(f"into: a raster of shape {(hx, hy)} for this domain, got {into.shape}")
+    free = np.zeros((hx, hy), bool) if into is None else into
 
     def mark(points):
         ij = np.floor((points - origin) / resolution).astype(int)
@@ -199,7 +209,9 @@ def rasterise_free_space(segments_start: np.ndarray, segments_end: np.ndarray, d
     for chunk in range(0, len(start), 4096):
         a, b = start[chunk:chunk + 4096], end[chunk:chunk + 4096]
         mark((a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 2))
-    return FreeSpace(jnp.asarray(free), jnp.asarray(origin, jnp.zeros(()).dtype), float(resolution))
+    # A copy of ``into``: on a CPU the device array may alias host memory marked later.
+    return FreeSpace(jnp.asarray(free if into is None else free.copy()), jnp.asarray(origin, jnp.zeros(()).dtype),
+                     float(resolution))
 
 
 class ArenaData(eqx.Module):
@@ -215,24 +227,32 @@ class ArenaData(eqx.Module):
 
 
 def arena_data(xy, theta, mask, free: FreeSpace, domain, cell: float, capacity: int | None = None,
-               texture=None, sigma=None) -> tuple[ArenaData, int]:
+               texture=None, sigma=None, base: Shapelets | None = None) -> tuple[ArenaData, int]:
     """Every report of a trajectory as the arena board's data: shapelets ``xy [S, 2]``,
     ``theta [S]`` (``mask`` marks those seen so far; ``sigma [S, 2]`` the reports'
     own spreads, if they have them), binned over ``domain``. A shapelet
-    that finds no room in its cell is masked out and counted. Returns the data and
+    that finds no room in its cell is masked out and counted. ``base``: the same
+    reports' shapelets from an earlier call, whose device arrays are kept (only the
+    mask is new; ``texture`` and ``sigma`` are then ``base``'s). Returns the data and
     that overflow count."""
     xy, theta, mask = np.asarray(xy, float), np.asarray(theta, float), np.asarray(mask, bool)
-    grid, overflow = build_grid(xy, mask, domain, cell, capacity)
+    cells, origin, overflow = _grid_cells(xy, mask, domain, cell, capacity)
     binned = np.zeros(mask.shape, bool)
-    cells = np.asarray(grid.cells).reshape(-1)
-    binned[cells[cells >= 0]] = True
-    texture = np.zeros_like(theta) if texture is None else np.asarray(texture, float)
+    listed = cells.reshape(-1)
+    binned[listed[listed >= 0]] = True
     dtype = jnp.zeros(()).dtype
-    shapelets = Shapelets(jnp.asarray(xy, dtype), jnp.asarray(theta, dtype), jnp.asarray(texture, dtype), jnp.asarray(binned),
-                          None if sigma is None else jnp.asarray(np.asarray(sigma, float).reshape(-1, 2), dtype))
     order = np.concatenate([np.flatnonzero(binned), np.flatnonzero(~binned)]).astype(np.int32)
-    return ArenaData(shapelets, grid, free, jnp.asarray(np.asarray(domain, float), dtype), jnp.asarray(order),
-                     jnp.int32(binned.sum())), overflow
+    # Sent to the device in one transfer: each array's own costs a wait on a GPU.
+    host = (cells, origin.astype(dtype), binned, np.asarray(domain, float).astype(dtype), order, np.int32(binned.sum()))
+    if base is None:
+        texture = np.zeros_like(theta) if texture is None else np.asarray(texture, float)
+        host += (xy.astype(dtype), theta.astype(dtype), texture.astype(dtype),
+                 None if sigma is None else np.asarray(sigma, float).reshape(-1, 2).astype(dtype))
+    elif base.xy.shape != xy.shape:
+        raise ValueError(f"base: shapelets of shape {base.xy.shape}, the reports are {xy.shape}")
+    cells, origin, binned, domain, order, count, *own = jax.device_put(host)
+    shapelets = eqx.tree_at(lambda q: q.mask, base, binned) if base is not None else Shapelets(*own[:3], binned, own[3])
+    return ArenaData(shapelets, ShapeletGrid(cells, origin, float(cell)), free, domain, order, count), overflow
 
 
 # --------------------------------------------------------------------------- factors
