@@ -9,7 +9,8 @@ reads no shapelet. No move reads all S shapelets, so a step's cost stays flat as
 the trajectory grows; the cached cause sums are written back at the block's indices
 only. After the record in which a multiple of ``refresh_every`` steps is passed the
 caches are recomputed exactly from each object's block, O((M + W) 9 C + S) per chain
-(the only O(S) part: one log per shapelet).
+(the only O(S) part: one log per shapelet), and once at the start of every run
+(against the run's data); a run's final states keep the caches its moves updated.
 
 The proposals are the blackboard's (``tactile_bb.inference.proposals``) where they
 read no shapelet; the shapelet-driven ones (orphan legs, wall pieces) use kernels of
@@ -599,7 +600,7 @@ class FusedSamples(eqx.Module):
 
 
 class FusedRun(eqx.Module):
-    states: FusedState  # [R, C] state rows
+    states: FusedState  # [R, C] state rows; caches as the moves left them (the next run refreshes)
     state_of_rung: Int[Array, "R C"]
     samples: FusedSamples
     stats: FusedStats
