@@ -377,8 +377,7 @@ class Explorer:
             visited[current] = True
         if policy == "corrected":
             run, frontier = mapper.run, s.frontier_discount > 0
-            near = self._near(current) if frontier else None
-            near_poses = jnp.asarray(poses[_pad(near, self.max_refresh)]) if frontier else None
+            near, near_poses = self._near_padded(current) if frontier else (None, None)
             centre = jnp.asarray(poses[current, :2])
             if frontier:
                 self._start_frontier(centre, near_poses, mapper.data.free)
@@ -417,15 +416,19 @@ class Explorer:
         and no walls). Wall pieces the map finds or drops far from the robot reach a
         pose's value when the robot comes near it again. ``seen`` is the free space
         swept so far and ``walls [N, 4]`` the map's wall pieces."""
-        poses = self.mapper.poses
-        near = self._near(current)
-        padded = jnp.asarray(poses[_pad(near, self.max_refresh)])
-        centre = jnp.asarray(poses[current, :2])
+        near, padded = self._near_padded(current)
+        centre = jnp.asarray(self.mapper.poses[current, :2])
         self._start_frontier(centre, padded, seen)
         value, truncated = _unseen_information(self.prediction_robot, centre, padded, walls, seen,
                                                self.settings.leg_density)
         self.truncated += int(truncated)
         return self._pulled(near, np.asarray(value), visited)
+
+    def _near_padded(self, current: int):
+        """``_near(current)`` and those poses ``[max_refresh, 3]`` on the device, padded
+        to one shape."""
+        near = self._near(current)
+        return near, jnp.asarray(self.mapper.poses[_pad(near, self.max_refresh)])
 
     def _start_frontier(self, centre, padded, seen) -> None:
         """Every pose's unexplored-space information before any sweep, once per run (the
