@@ -237,8 +237,9 @@ def test_unexplored_space_is_kept_up_to_date_near_the_robot():
 
 def test_corrected_scores_are_the_whisk_information_plus_the_frontier_pull():
     """The ``corrected`` policy's one program (samples after burn-in, the best chain's
-    wall pieces, whisk information, unexplored space near the robot) scores what its
-    parts give computed one by one."""
+    wall pieces, the lone legs at them left out, whisk information, unexplored space
+    near the robot) scores what its parts give computed one by one."""
+    from tactile_bb.exploration.information import lone_legs_off_walls
     from tactile_bb.exploration.loop import _corrected_scores, _pad
 
     settings = ExploreSettings.fast()
@@ -262,6 +263,8 @@ def test_corrected_scores_are_the_whisk_information_plus_the_frontier_pull():
         flat = lambda x: jnp.asarray(np.asarray(x)[start:].reshape((-1,) + x.shape[2:]))
         samples = [flat(x) for x in (run.samples.table_pose, run.samples.table_active, run.samples.leg_pose,
                                      run.samples.leg_active)]
+        samples[3] = lone_legs_off_walls(samples[2], samples[3], flat(run.samples.leg_parent), samples[1], walls,
+                                         settings.wall_gap)
         params = mapper.params
         information, _ = _corrected_scores(explorer.prediction_robot, jnp.asarray(poses[current, :2]),
                                            jnp.asarray(poses[_pad(candidates, explorer.max_candidates)]), *samples,
@@ -290,6 +293,8 @@ def test_settings_are_checked():
         ExploreSettings(leg_density=float("nan"))
     with pytest.raises(ValueError, match="frontier_discount"):
         ExploreSettings(frontier_discount=1.0)
+    with pytest.raises(ValueError, match="wall_gap"):
+        ExploreSettings(wall_gap=-0.1)
 
 
 def _check_closed_loop(policies):
@@ -350,3 +355,23 @@ def test_world_legs_stand_at_every_corner_of_a_sampled_table():
     assert legs.shape == (1, 1 + 8, 3)
     np.testing.assert_array_equal(np.asarray(active), [[False] + [True] * 4 + [False] * 4])
     np.testing.assert_allclose(np.asarray(legs[0, 1:5, :2]), np.asarray(rect_corners(table[0, 0], 6.0, 4.0)), atol=1e-6)
+
+
+def test_lone_legs_against_a_wall_piece_leave_the_worlds():
+    from tactile_bb.exploration.information import lone_legs_off_walls
+
+    # Sample 0: a lone leg 0.25 dm behind a piece along x = 0, a lone leg in the open,
+    # and a table's child against the piece; sample 1 holds the same legs, their
+    # table gone (its child a lone leg now). The second piece is inactive (far away).
+    legs = jnp.array([[[-0.25, 5.0, 0.0], [8.0, 8.0, 0.0], [0.3, 12.0, 0.0]]] * 2)
+    active = jnp.ones((2, 3), bool)
+    parent = jnp.array([[-1, -1, 0], [-1, -1, 0]])
+    table_active = jnp.array([[True], [False]])
+    walls = jnp.array([[0.0, 0.0, 0.0, 20.0], [1e4, 1e4, 1e4, 1e4]])
+    kept = lone_legs_off_walls(legs, active, parent, table_active, walls, 0.6)
+    np.testing.assert_array_equal(np.asarray(kept), [[False, True, True], [False, True, False]])
+    # Past the piece's end a leg is as far from it as from its end point.
+    beyond = lone_legs_off_walls(jnp.array([[[0.0, 20.5, 0.0], [0.0, 20.7, 0.0]]]), jnp.ones((1, 2), bool),
+                                 jnp.array([[-1, -1]]), jnp.array([[False]]), walls, 0.6)
+    np.testing.assert_array_equal(np.asarray(beyond), [[False, True]])
+    assert lone_legs_off_walls(legs, active, parent, table_active, walls, 0.0) is active

@@ -10,6 +10,10 @@ noise blurs where a whisker touches, not whether). A whisker predicted to miss i
 some samples and touch in others is informative either way: the free-space outcome
 is evidence too, as the fused map's free-space factor makes it.
 
+Lone legs against the map's wall pieces are left out of the worlds
+(``lone_legs_off_walls``): whether a wall's reports are a piece or a leg is
+uncertain over the samples, but it is not what the robot explores for.
+
 The samples only hold objects where reports are: the birth proposals are data
 driven, so an unexplored region is empty in every sample, though the posterior there
 is the prior. That part is added in closed form: objects of the prior, Poisson with
@@ -57,6 +61,25 @@ def world_legs(table_pose: Float[Array, "S K 3"], table_active: Bool[Array, "S K
     corners = jnp.concatenate([xy, theta], -1).reshape(table_pose.shape[0], -1, 3)  # [S, 4K, 3]
     corner_active = jnp.repeat(table_active, 4, -1)
     return jnp.concatenate([leg_pose, corners], 1), jnp.concatenate([leg_active, corner_active], 1)
+
+
+def lone_legs_off_walls(leg_pose: Float[Array, "S M 3"], leg_active: Bool[Array, "S M"], leg_parent, table_active,
+                        walls: Float[Array, "N 4"], gap: float) -> Bool[Array, "S M"]:
+    """``leg_active`` less the lone legs (no active parent) within ``gap`` dm of a wall
+    piece (segments ``walls``; inactive ones far away). Such a leg is the map's rival
+    explanation of reports along a wall: whether a whisk along the wall finds it or
+    a piece is uncertain over the samples, so it would score as information, but it
+    is no table's, and the map's tables are what the robot explores for. A table's
+    children, and lone legs away from the walls (an unfinished table's), stay."""
+    if gap <= 0:
+        return leg_active
+    a, b = walls[:, :2], walls[:, 2:]
+    ab = b - a
+    p = leg_pose[..., None, :2]  # [S, M, 1, 2]
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+    gap2 = jnp.min(jnp.sum((p - (a + t[..., None] * ab)) ** 2, -1), -1)  # [S, M]
+    has_parent = (leg_parent >= 0) & jnp.take_along_axis(table_active, jnp.clip(leg_parent, 0), -1)
+    return leg_active & (has_parent | (gap2 >= gap**2))
 
 
 def predicted_touches(robot: Robot, poses: Float[Array, "A 3"], leg_pose: Float[Array, "S M 3"],

@@ -42,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from tactile_bb.exported import exported_jit
-from tactile_bb.exploration.information import (FAR, predicted_touches, unseen_areas, unseen_entropy,
-                                                whisk_information, world_legs)
+from tactile_bb.exploration.information import (FAR, lone_legs_off_walls, predicted_touches, unseen_areas,
+                                                unseen_entropy, whisk_information, world_legs)
 from tactile_bb.exploration.occupancy import foveal_cells, leg_present, paper_entropy_change, table_occupancy
 from tactile_bb.inference.fused import FusedProblem, run_fused
 from tactile_bb.mapping.fused import FusedMapper, FusedSettings
@@ -75,7 +75,9 @@ class ExploreSettings:
     ``table_tops_block`` makes table tops obstacles too; by default, as on the
     paper's pose grid, the robot fits under a table top and only legs block it.
     ``frontier_discount`` (per move, in [0, 1)) weighs what the ``corrected`` policy
-    could see beyond its next move (``frontier_pull``); 0 makes it greedy."""
+    could see beyond its next move (``frontier_pull``); 0 makes it greedy. Its
+    worlds leave out the lone legs within ``wall_gap`` of the map's wall pieces
+    (``lone_legs_off_walls``; 0 keeps them)."""
 
     num_poses: int = 200
     step: int = 1
@@ -88,6 +90,7 @@ class ExploreSettings:
     prediction_sweep_samples: int = 9
     table_tops_block: bool = False
     frontier_discount: float = 0.9
+    wall_gap: float = 0.6
 
     def __post_init__(self):
         for name in ("num_poses", "step", "hot_steps", "prediction_sweep_samples"):
@@ -101,6 +104,8 @@ class ExploreSettings:
                 raise ValueError(f"ExploreSettings.{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.frontier_discount < 1:
             raise ValueError(f"ExploreSettings.frontier_discount must lie in [0, 1), got {self.frontier_discount}")
+        if not (self.wall_gap >= 0 and math.isfinite(self.wall_gap)):
+            raise ValueError(f"ExploreSettings.wall_gap must be finite and >= 0, got {self.wall_gap}")
         if not (self.leg_density >= 0 and math.isfinite(self.leg_density)):
             raise ValueError(f"ExploreSettings.leg_density must be finite and >= 0, got {self.leg_density}")
 
@@ -221,11 +226,16 @@ class PoseGraph:
         return int(ok[int(jax.random.randint(key, (), 0, len(ok)))])
 
 
-def _posterior_samples(samples, start: int):
+def _posterior_samples(samples, start: int, walls=None, wall_gap: float = 0.0):
     """The beta = 1 samples of a run (``FusedSamples``) from record ``start`` on,
-    flattened ``[S, ...]``."""
+    flattened ``[S, ...]``: table poses and activity, leg poses and activity, the lone
+    legs within ``wall_gap`` of the wall pieces ``walls`` inactive
+    (``lone_legs_off_walls``)."""
     flat = lambda x: x[start:].reshape((-1,) + x.shape[2:])
-    return flat(samples.table_pose), flat(samples.table_active), flat(samples.leg_pose), flat(samples.leg_active)
+    table_active, leg_pose, leg_active = flat(samples.table_active), flat(samples.leg_pose), flat(samples.leg_active)
+    if walls is not None:
+        leg_active = lone_legs_off_walls(leg_pose, leg_active, flat(samples.leg_parent), table_active, walls, wall_gap)
+    return flat(samples.table_pose), table_active, leg_pose, leg_active
 
 
 def _map_walls(states, state_of_rung, wall_length: float) -> jnp.ndarray:
@@ -299,15 +309,15 @@ def _unseen_information(robot: Robot, centre, poses, walls, seen, leg_density):
 
 @exported_jit
 def _corrected_decision(robot: Robot, centre, poses, near_poses, samples, start: int, table_size, leg_width, states,
-                        state_of_rung, wall_length: float, seen, leg_density):
+                        state_of_rung, wall_length: float, seen, leg_density, wall_gap: float = 0.0):
     """The ``corrected`` policy's device work in one program (one dispatch, one wait):
     the whisk information of the candidates ``poses`` over the samples from record
-    ``start`` on, and the unexplored-space information of ``near_poses`` (None: not
-    wanted), both with the best chain's wall pieces; and how many objects within reach
-    were left out."""
+    ``start`` on (their lone legs within ``wall_gap`` of a wall piece left out), and
+    the unexplored-space information of ``near_poses`` (None: not wanted), both with
+    the best chain's wall pieces; and how many objects within reach were left out."""
     walls = _map_walls(states, state_of_rung, wall_length)
-    information, truncated = _corrected_scores(robot, centre, poses, *_posterior_samples(samples, start), table_size,
-                                               leg_width, walls, seen, leg_density)
+    information, truncated = _corrected_scores(robot, centre, poses, *_posterior_samples(samples, start, walls, wall_gap),
+                                               table_size, leg_width, walls, seen, leg_density)
     if near_poses is None:
         return information, None, truncated
     unseen, walls_left_out = _unseen_information(robot, centre, near_poses, walls, seen, leg_density)
@@ -385,7 +395,7 @@ class Explorer:
                 self.prediction_robot, centre, jnp.asarray(poses[padded]), near_poses, run.samples,
                 int(s.fused.burn_in * run.samples.table_active.shape[0]), (params.table_width, params.table_breadth),
                 params.leg_width, run.states, run.state_of_rung, mapper.model.wall_length, mapper.data.free,
-                s.leg_density)
+                s.leg_density, float(s.wall_gap))
             self.truncated += int(truncated)
             values = np.asarray(values)[: len(candidates)]
             if frontier:
