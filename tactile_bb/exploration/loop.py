@@ -19,8 +19,9 @@ next pose among the reachable ones not yet visited:
   (``occupancy.paper_entropy_change``); the heading at random;
 - ``corrected``: the expected information of each candidate whisk over the fused
   map's beta = 1 samples, free space and unexplored space included
-  (``information.whisk_information``), plus what lies beyond the move: the
-  unexplored space of the unvisited poses, discounted per move needed to reach them
+  (``information.whisk_information``; the samples' lone legs at the map's wall
+  pieces left out, ``wall_gap``), plus what lies beyond the move: the unexplored
+  space of the unvisited poses, discounted per move needed to reach them
   (``frontier_discount``, ``PoseGraph.frontier_pull``).
 
 When every reachable pose has been visited, each policy drives one step along the
