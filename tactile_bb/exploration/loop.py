@@ -227,15 +227,15 @@ class PoseGraph:
         return int(ok[int(jax.random.randint(key, (), 0, len(ok)))])
 
 
-def _posterior_samples(samples, start: int, walls=None, wall_gap: float = 0.0):
+def _posterior_samples(samples, start: int, walls, wall_gap: float):
     """The beta = 1 samples of a run (``FusedSamples``) from record ``start`` on,
     flattened ``[S, ...]``: table poses and activity, leg poses and activity, the lone
     legs within ``wall_gap`` of the wall pieces ``walls`` inactive
     (``lone_legs_off_walls``)."""
     flat = lambda x: x[start:].reshape((-1,) + x.shape[2:])
-    table_active, leg_pose, leg_active = flat(samples.table_active), flat(samples.leg_pose), flat(samples.leg_active)
-    if walls is not None:
-        leg_active = lone_legs_off_walls(leg_pose, leg_active, flat(samples.leg_parent), table_active, walls, wall_gap)
+    table_active, leg_pose = flat(samples.table_active), flat(samples.leg_pose)
+    leg_active = lone_legs_off_walls(leg_pose, flat(samples.leg_active), flat(samples.leg_parent), table_active, walls,
+                                     wall_gap)
     return flat(samples.table_pose), table_active, leg_pose, leg_active
 
 
@@ -310,7 +310,7 @@ def _unseen_information(robot: Robot, centre, poses, walls, seen, leg_density):
 
 @exported_jit
 def _corrected_decision(robot: Robot, centre, poses, near_poses, samples, start: int, table_size, leg_width, states,
-                        state_of_rung, wall_length: float, seen, leg_density, wall_gap: float = 0.0):
+                        state_of_rung, wall_length: float, seen, leg_density, wall_gap: float):
     """The ``corrected`` policy's device work in one program (one dispatch, one wait):
     the whisk information of the candidates ``poses`` over the samples from record
     ``start`` on (their lone legs within ``wall_gap`` of a wall piece left out), and
