@@ -49,10 +49,12 @@ def default_cache_dir() -> Path:
     return root / "tactile_bb" / "jax"
 
 
-def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.2) -> Path | None:
+def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_seconds: float = 0.0) -> Path | None:
     """Store compiled programs under ``path`` (default ``default_cache_dir()``) and load
     them in later processes; programs that compile in under ``min_compile_seconds`` are
-    not stored. Returns the folder in use, or None where the cache is off: disabled
+    not stored (by default every one is: the small programs of op-by-op work, dozens
+    in a map, cost 1.8 s of compiling in each new process on a 2-core CPU when they
+    were left out, and load in milliseconds). Returns the folder in use, or None where the cache is off: disabled
     by ``TACTILE_BB_CACHE_DIR=off``, or the folder cannot be written (a warning, never
     an error: the cache only saves time). A cache folder already chosen through JAX's
     own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. The exported-program store

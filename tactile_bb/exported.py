@@ -14,15 +14,23 @@ program:
 - the versions of Python and of the libraries a trace runs through (JAX, jaxlib,
   NumPy, Equinox, Optimistix, Lineax) and JAX's flags that change a trace;
 - the static arguments (pickled, so every field counts), the arrays' tree, shapes,
-  dtypes, weak types and shardings, and the devices.
+  dtypes, weak types and shardings, and the devices (their ids), XLA's flags and the
+  backend's build.
 
-A match runs the stored program (``jax.export.deserialize`` and ``Exported.call``,
-whose compiled form the compilation cache holds); a miss traces, exports and stores it,
-and runs it the same way, so a first and a later run execute the same program. The
-store only ever saves time: an entry that cannot be read is replaced, a function that
-cannot be exported (a host callback, a static argument that cannot be pickled) runs
-as ``eqx.filter_jit`` would, and the store keeps at most ``max_bytes`` (the entries
-used least recently go first).
+A match runs the stored program. Beside its StableHLO an entry keeps the program's
+compiled form (``jax.experimental.serialize_executable``): a later process loads it
+(one XLA load and no lowering; lowering the fused sampler's program cost 0.18 s of a
+second ``tactile-bb map`` on a 2-core CPU) and times the load as a compilation
+(``LOAD_EVENT``, which ``mapping.stages`` counts). Only a program XLA compiled in
+that process is kept so: a CPU program loaded from the compilation cache serialises
+without its kernels. An entry without one runs its StableHLO (``jax.export.deserialize``
+and ``Exported.call``, whose compiled form the compilation cache holds). A miss
+traces, exports, compiles and stores the program, and runs what it compiled, so a
+first and a later run execute the same program. The store only ever saves time: an
+entry that cannot be read is replaced, a function that cannot be exported (a host
+callback, a static argument that cannot be pickled) runs as ``eqx.filter_jit``
+would, and the store keeps at most ``max_bytes`` (the entries used least recently go
+first).
 """
 
 from __future__ import annotations
@@ -32,7 +40,9 @@ import hashlib
 import os
 import pickle
 import platform
+import time
 import warnings
+import zlib
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -40,10 +50,15 @@ from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
+import jax.monitoring
+from jax.experimental import serialize_executable
 
+from tactile_bb.arrays import device_array
 from tactile_bb.files import atomic_write
 
 SUFFIX = ".jaxexport"
+# JAX's own timings see no compile when a stored executable loads: the load is timed here.
+LOAD_EVENT = "/tactile_bb/exported/executable_load_duration"
 DEFAULT_MAX_BYTES = 512 * 2**20
 # Libraries whose Python code runs while a program is traced.
 TRACED_LIBRARIES = ("jax", "jaxlib", "numpy", "equinox", "optimistix", "lineax")
@@ -95,11 +110,15 @@ def source_digest() -> str:
 
 
 def _sharding_key(x) -> tuple:
+    # The devices count: a compiled program runs on the devices it was compiled for.
     sharding = getattr(x, "sharding", None)
     if isinstance(sharding, jax.sharding.NamedSharding):
-        return ("named", tuple(sharding.mesh.shape.items()), str(sharding.spec))
-    if sharding is None or isinstance(sharding, jax.sharding.SingleDeviceSharding):
-        return ("single",)
+        return ("named", tuple(sharding.mesh.shape.items()), str(sharding.spec),
+                tuple(d.id for d in sharding.mesh.devices.flat))
+    if sharding is None:
+        return ("single", jax.devices()[0].id)
+    if isinstance(sharding, jax.sharding.SingleDeviceSharding):
+        return ("single", next(iter(sharding.device_set)).id)
     return (type(sharding).__name__, str(sharding))
 
 
@@ -110,8 +129,10 @@ def _leaf_key(x) -> tuple:
 
 def _environment_key() -> tuple:
     devices = jax.devices()
+    # XLA's flags and the backend's build decide the compiled form kept beside the StableHLO.
     return (tuple((flag, str(getattr(jax.config, flag, None))) for flag in TRACE_FLAGS),
-            devices[0].platform, devices[0].device_kind, len(devices), jax.process_count())
+            devices[0].platform, devices[0].device_kind, len(devices), jax.process_count(),
+            os.environ.get("XLA_FLAGS", ""), devices[0].client.platform_version)
 
 
 def _evict(folder: Path, max_bytes: int) -> None:
@@ -177,7 +198,7 @@ class ExportedJit:
         if kwargs:
             raise TypeError(f"{self._name}: keyword arguments are not supported with static_argnums")
         static_at = {i % len(args) for i in self._static_argnums}
-        dynamic = tuple(None if i in static_at else jax.tree.map(jax.numpy.asarray, a) for i, a in enumerate(args))
+        dynamic = tuple(None if i in static_at else jax.tree.map(device_array, a) for i, a in enumerate(args))
         static = tuple(a if i in static_at else jax.tree.map(lambda _: None, a) for i, a in enumerate(args))
         return (dynamic, {}), (static, {})
 
@@ -197,10 +218,17 @@ class ExportedJit:
             return None
         if path.exists():
             try:
+                start = time.perf_counter()
                 entry = pickle.loads(path.read_bytes())
-                exported = jax.export.deserialize(bytearray(entry["exported"]))
+                out_treedef = jax.tree.structure(entry["out_skeleton"])
                 os.utime(path)  # recently used: evicted last
-                return _Program(self._caller(exported), jax.tree.structure(entry["out_skeleton"]), entry["out_static"])
+                call = _load_executable(entry.get("executable"))
+                if call is not None:
+                    jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - start,
+                                                              fun_name=f"jit({self._name})")
+                    return _Program(call, out_treedef, entry["out_static"])
+                exported = jax.export.deserialize(bytearray(entry["exported"]))
+                return _Program(self._caller(exported), out_treedef, entry["out_static"])
             except Exception as err:  # noqa: BLE001 (a damaged or foreign entry is replaced, never fatal)
                 warnings.warn(f"exported program {path.name} unreadable ({type(err).__name__}); exporting anew",
                               stacklevel=3)
@@ -220,15 +248,17 @@ class ExportedJit:
             # A tree's structure is kept as a skeleton (its leaves zeros): a pickled treedef
             # of Equinox modules unpickles with sentinels Equinox no longer recognises.
             skeleton = jax.tree.unflatten(held["out_treedef"], [0] * held["out_treedef"].num_leaves)
+            compiled, fresh = _compile(self._caller(exported), leaves)
             blob = pickle.dumps({"exported": bytes(exported.serialize()), "out_skeleton": skeleton,
-                                 "out_static": held["out_static"]}, protocol=4)
+                                 "out_static": held["out_static"],
+                                 "executable": _dump_executable(compiled) if fresh else None}, protocol=4)
         except Exception as err:  # noqa: BLE001 (what cannot be exported still runs, compiled as before)
             warnings.warn(f"{self._name}: not kept in the exported-program store ({type(err).__name__}: {err})",
                           stacklevel=3)
             return None
         atomic_write(path, lambda f: f.write(blob), binary=True)
         _evict(folder, _store["max_bytes"])
-        return _Program(self._caller(exported), held["out_treedef"], held["out_static"])
+        return _Program(compiled, held["out_treedef"], held["out_static"])
 
     def _caller(self, exported) -> Callable:
         def call(*flat_leaves):
@@ -242,6 +272,49 @@ class ExportedJit:
         return self._jit.lower(*args, **kwargs)
 
 
+CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+
+
+def _compile(jitted, leaves) -> tuple[Any, bool]:
+    """The compiled program and whether XLA compiled it here: a CPU program loaded from
+    the compilation cache serialises without its kernels (it then fails when run),
+    so only a fresh compile is kept."""
+    hits = []
+
+    def on_event(event: str, **_) -> None:
+        if event == CACHE_HIT_EVENT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(on_event)
+    try:
+        compiled = jitted.lower(*leaves).compile()
+    finally:
+        jax.monitoring.unregister_event_listener(on_event)
+    return compiled, not hits
+
+
+def _dump_executable(compiled) -> bytes | None:
+    """The compiled program and the ids of the devices it runs on, compressed (None
+    where it cannot be serialised: it is then compiled, through the compilation cache,
+    in every process)."""
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        # serialize() reads the same attribute: the devices the program was compiled for.
+        device_ids = [d.id for d in compiled._executable._unloaded_executable.device_list]
+        return zlib.compress(pickle.dumps((payload, in_tree, out_tree, device_ids), protocol=4), 1)
+    except Exception:  # noqa: BLE001 (a backend without serialisation keeps the StableHLO only)
+        return None
+
+
+def _load_executable(blob: bytes | None):
+    if blob is None:
+        return None
+    payload, in_tree, out_tree, device_ids = pickle.loads(zlib.decompress(blob))
+    devices = {d.id: d for d in jax.devices()}
+    return serialize_executable.deserialize_and_load(payload, in_tree, out_tree,
+                                                     execution_devices=[devices[i] for i in device_ids])
+
+
 def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_argnums: tuple[int, ...] | None = None):
     """``ExportedJit(fn)``; as a decorator with or without arguments. ``name`` starts
     the store's file names; ``static_argnums`` gives ``jax.jit``'s treatment of the
@@ -252,4 +325,4 @@ def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_
     return ExportedJit(fn, name, static_argnums)
 
 
-__all__ = ["ExportedJit", "exported_jit", "exported_store", "source_digest", "use_exported_store"]
+__all__ = ["LOAD_EVENT", "ExportedJit", "exported_jit", "exported_store", "source_digest", "use_exported_store"]

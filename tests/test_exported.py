@@ -152,33 +152,75 @@ def test_the_store_keeps_to_its_size_dropping_the_least_recently_used(tmp_path):
 
 
 _SECOND_PROCESS = """
-    import json, sys, jax, jax.numpy as jnp
+    import json, sys, jax, jax.numpy as jnp, jax.monitoring
     sys.path.insert(0, {tests!r})
     import test_exported as t
     from tactile_bb.compilation import use_compilation_cache
+    events = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, duration, fun_name="", **_: events.append((event, fun_name)))
     folder = use_compilation_cache({cache!r})
     key, scene, scale = t._inputs()
     out = t.ExportedJit(t.scatter)(key, scene, scale, 0.25)
+    count = lambda name: sum(e == name and f == "jit(scatter)" for e, f in events)
     print(json.dumps(dict(traces=len(t.TRACES), centres=[float(v) for v in out[0].centres],
-                          store=str(t.exported_store()))))
+                          store=str(t.exported_store()), lowered=count("/jax/core/compile/jaxpr_to_mlir_module_duration"),
+                          loaded=count(t.exported.LOAD_EVENT))))
 """
 
 
 def test_a_second_process_runs_the_first_ones_program_untraced(tmp_path):
+    """A second process loads the first one's compiled program: no trace, no lowering,
+    the load timed. Where the first process's compile came from the compilation cache
+    (its store entry lost), the entry keeps the StableHLO only, and a later process
+    runs that, with the same bits (a cache-loaded CPU program would serialise broken)."""
     import json
     import os
     from pathlib import Path
 
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     code = textwrap.dedent(_SECOND_PROCESS.format(tests=str(Path(__file__).parent), cache=str(tmp_path / "cache")))
-    runs = []
-    for _ in range(2):
+
+    def run():
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
         assert out.returncode == 0, out.stderr[-2000:]
-        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    assert runs[0]["store"] == str(tmp_path / "cache" / "exported")
-    assert runs[0]["traces"] == 1 and runs[1]["traces"] == 0
-    assert runs[0]["centres"] == runs[1]["centres"]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    assert first["store"] == str(tmp_path / "cache" / "exported")
+    assert first["traces"] == 1 and first["loaded"] == 0
+    assert second["traces"] == 0 and second["lowered"] == 0 and second["loaded"] == 1
+    assert first["centres"] == second["centres"]
+    for entry in (tmp_path / "cache" / "exported").glob(f"*{SUFFIX}"):
+        entry.unlink()
+    third, fourth = run(), run()  # the compile of the third comes from the compilation cache
+    assert third["traces"] == 1 and fourth["traces"] == 0
+    assert fourth["loaded"] == 0 and fourth["lowered"] == 1
+    assert third["centres"] == fourth["centres"] == first["centres"]
+
+
+def test_an_entry_keeps_a_compiled_program_only_where_xla_compiled_it(store, monkeypatch):
+    import pickle
+
+    key, scene, scale = _inputs()
+    expected = ExportedJit(scatter)(key, scene, scale, 0.25)
+    (path,) = store.glob(f"*{SUFFIX}")
+    assert pickle.loads(path.read_bytes())["executable"] is not None
+    path.unlink()
+    real = exported._compile
+    monkeypatch.setattr(exported, "_compile", lambda jitted, leaves: (real(jitted, leaves)[0], False))
+    assert _same(ExportedJit(scatter)(key, scene, scale, 0.25), expected)
+    assert pickle.loads(path.read_bytes())["executable"] is None
+    assert _same(ExportedJit(scatter)(key, scene, scale, 0.25), expected)  # from the StableHLO
+
+
+def test_xla_flags_and_device_ids_key_the_program(store, monkeypatch):
+    key, scene, scale = _inputs()
+    ExportedJit(scatter)(key, scene, scale, 0.25)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")  # read by the key, not by XLA here
+    ExportedJit(scatter)(key, scene, scale, 0.25)
+    assert len(list(store.glob(f"*{SUFFIX}"))) == 2
+    assert exported._sharding_key(jnp.zeros(2))[-1] == jax.devices()[0].id
 
 
 def test_the_compilation_cache_brings_the_store_unless_it_is_turned_off(monkeypatch):

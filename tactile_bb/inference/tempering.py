@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, Key, PRNGKeyArray
 
+from tactile_bb.arrays import device_array
+
 
 def paper_schedule(steps_per_level: int, t_start: float = 7.5, t_step: float = 0.5, t_end: float = 1.0,
                    hold_levels: int = 0) -> Float[Array, " T"]:
@@ -30,7 +32,7 @@ def paper_schedule(steps_per_level: int, t_start: float = 7.5, t_step: float = 0
     if levels[-1] > t_end + 1e-9:
         levels = np.append(levels, t_end)
     levels = np.concatenate([np.full(hold_levels, t_start), levels])
-    return jnp.asarray(np.repeat(1.0 / levels, steps_per_level))
+    return device_array(np.repeat(1.0 / levels, steps_per_level))
 
 
 def geometric_ladder(num_rungs: int, beta_min: float) -> Float[Array, " R"]:
@@ -39,7 +41,7 @@ def geometric_ladder(num_rungs: int, beta_min: float) -> Float[Array, " R"]:
         raise ValueError(f"num_rungs must be >= 1, got {num_rungs}")
     if not 0 < beta_min <= 1:
         raise ValueError(f"beta_min must lie in (0, 1], got {beta_min}")
-    return jnp.asarray(np.geomspace(1.0, beta_min, num_rungs)) if num_rungs > 1 else jnp.ones(1)
+    return device_array(np.geomspace(1.0, beta_min, num_rungs) if num_rungs > 1 else np.ones(1))
 
 
 def rung_of_state(state_of_rung: Int[Array, "R C"]) -> Int[Array, "R C"]:

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from tactile_bb.arrays import device_array
 from tactile_bb.exported import exported_jit
 from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
 from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, canonical_board, log_joint
@@ -66,7 +67,7 @@ class MappingSettings:
 
     def schedule(self) -> jnp.ndarray:
         cold = 1.0 / np.geomspace(1.0, self.t_cold, self.cold_steps) if self.cold_steps else np.zeros(0)
-        return jnp.concatenate([paper_schedule(self.steps_per_level), jnp.asarray(cold)])
+        return device_array(np.concatenate([np.asarray(paper_schedule(self.steps_per_level)), cold]))
 
     def sampler_config(self) -> SamplerConfig:
         return SamplerConfig.paper() if self.acceptance == "paper" else SamplerConfig()
@@ -129,9 +130,9 @@ def simulate_reports(key, arena: Arena, poses: np.ndarray, noise: NoiseModel, ro
     sigma)``. Reports carry ``noise`` (``sigma`` is then ``None``: every report has
     the model's spreads), or with a ``sensor`` come from simulated strain through its
     classifiers, each with its own spreads ``sigma [P, W, 2]`` (dm, rad)."""
-    legs = jnp.asarray(arena.leg_poses())
-    walls = jnp.asarray(np.asarray(arena.walls, float))
-    contacts = _contacts_jit(robot, jnp.asarray(poses), legs, jnp.asarray(arena.leg_widths(), legs.dtype), walls)
+    legs = device_array(arena.leg_poses())
+    walls = device_array(np.asarray(arena.walls, float))
+    contacts = _contacts_jit(robot, device_array(poses), legs, device_array(arena.leg_widths(), legs.dtype), walls)
     if sensor is None:
         xy, theta = _noisy_jit(key, contacts, noise.sigma_r, noise.sigma_theta)
         sigma = None

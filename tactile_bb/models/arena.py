@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from tactile_bb.arrays import device_array, device_full, float_dtype
 from tactile_bb.geometry import rects_overlap_trig, wrap_angle
 from tactile_bb.models.board import Board, LegRow, Shapelets, leg_row
 from tactile_bb.models.classes import TableClasses
@@ -105,7 +106,7 @@ class ArenaBoard(eqx.Module):
         if int(max_walls) < 1:
             raise ValueError(f"max_walls must be >= 1, got {max_walls}")
         board = Board.empty(max_tables, max_legs, params)
-        return cls(board, jnp.zeros((max_walls, 3), board.leg_pose.dtype), jnp.zeros(max_walls, bool))
+        return cls(board, device_full((max_walls, 3), 0.0, board.leg_pose.dtype), device_full(max_walls, False, bool))
 
 
 # --------------------------------------------------------------------------- data
@@ -210,7 +211,7 @@ def rasterise_free_space(segments_start: np.ndarray, segments_end: np.ndarray, d
         a, b = start[chunk:chunk + 4096], end[chunk:chunk + 4096]
         mark((a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 2))
     # A copy of ``into``: on a CPU the device array may alias host memory marked later.
-    return FreeSpace(jnp.asarray(free if into is None else free.copy()), jnp.asarray(origin, jnp.zeros(()).dtype),
+    return FreeSpace(device_array(free if into is None else free.copy()), device_array(origin, float_dtype()),
                      float(resolution))
 
 

@@ -17,6 +17,7 @@ density on the quotient. ``canonical_board`` maps any board to its copy.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -76,19 +77,8 @@ class Board(eqx.Module):
         if int(max_legs) < 1:
             raise ValueError(f"max_legs must be >= 1, got {max_legs}")
         params = ModelParams.paper() if params is None else params
-        size = jnp.broadcast_to(params.table_size, (max_tables, 3))
-        return cls(
-            table_pose=jnp.zeros((max_tables, 3)),
-            table_size=jnp.asarray(size, dtype=jnp.zeros(()).dtype),
-            table_texture=jnp.zeros(max_tables),
-            table_active=jnp.zeros(max_tables, bool),
-            leg_pose=jnp.zeros((max_legs, 3)),
-            leg_width=jnp.full(max_legs, params.leg_width, dtype=jnp.zeros(()).dtype),
-            leg_texture=jnp.zeros(max_legs),
-            leg_parent=jnp.full(max_legs, -1, jnp.int32),
-            leg_corner=jnp.full(max_legs, -1, jnp.int32),
-            leg_active=jnp.zeros(max_legs, bool),
-        )
+        return _empty_board(cls, int(max_tables), int(max_legs), params.table_width, params.table_breadth,
+                            params.leg_width)
 
     @classmethod
     def from_lists(
@@ -357,3 +347,24 @@ def canonical_board(board: Board) -> Board:
         (board.table_pose.at[..., 2].set(theta),
          board.leg_pose.at[..., 2].set(wrap_angle(board.leg_pose[..., 2], LEG_HEADING_PERIOD)),
          relabel_corner(board.leg_corner, child_flipped)))
+
+
+# One program for every field (op by op, each field's fill compiled on its own in
+# every process); inside another trace it is inlined.
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _empty_board(cls, max_tables: int, max_legs: int, table_width, table_breadth, leg_width) -> Board:
+    size = jnp.broadcast_to(jnp.stack([jnp.asarray(table_width), jnp.asarray(table_breadth), jnp.asarray(leg_width)]),
+                            (max_tables, 3))
+    return cls(
+        table_pose=jnp.zeros((max_tables, 3)),
+        table_size=jnp.asarray(size, dtype=jnp.zeros(()).dtype),
+        table_texture=jnp.zeros(max_tables),
+        table_active=jnp.zeros(max_tables, bool),
+        leg_pose=jnp.zeros((max_legs, 3)),
+        leg_width=jnp.full(max_legs, leg_width, dtype=jnp.zeros(()).dtype),
+        leg_texture=jnp.zeros(max_legs),
+        leg_parent=jnp.full(max_legs, -1, jnp.int32),
+        leg_corner=jnp.full(max_legs, -1, jnp.int32),
+        leg_active=jnp.zeros(max_legs, bool),
+    )
+
