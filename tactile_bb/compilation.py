@@ -54,12 +54,13 @@ def use_compilation_cache(path: str | os.PathLike | None = None, min_compile_sec
     them in later processes; programs that compile in under ``min_compile_seconds`` are
     not stored (by default every one is: the small programs of op-by-op work, dozens
     in a map, cost 1.8 s of compiling in each new process on a 2-core CPU when they
-    were left out, and load in milliseconds). Returns the folder in use, or None where the cache is off: disabled
-    by ``TACTILE_BB_CACHE_DIR=off``, or the folder cannot be written (a warning, never
-    an error: the cache only saves time). A cache folder already chosen through JAX's
-    own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. The exported-program store
-    (``tactile_bb.exported``: programs traced once, not in every process) goes in its
-    ``exported`` subfolder, unless ``TACTILE_BB_EXPORTED=off``."""
+    were left out, and load in milliseconds). Returns the folder in use, or None
+    where the cache is off: disabled by ``TACTILE_BB_CACHE_DIR=off``, or the folder
+    cannot be written (a warning, never an error: the cache only saves time). A
+    cache folder already chosen through JAX's own setting
+    (``JAX_COMPILATION_CACHE_DIR``) is kept. The exported-program store
+    (``tactile_bb.exported``: programs traced once, not in every process) goes in
+    its ``exported`` subfolder, unless ``TACTILE_BB_EXPORTED=off``."""
     if os.environ.get(ENV_DIR, None) in ("off", "0") or (ENV_DIR in os.environ and not os.environ[ENV_DIR]):
         return None
     if path is None and jax.config.jax_compilation_cache_dir:

@@ -164,7 +164,8 @@ _SECOND_PROCESS = """
     out = t.ExportedJit(t.scatter)(key, scene, scale, 0.25)
     count = lambda name: sum(e == name and f == "jit(scatter)" for e, f in events)
     print(json.dumps(dict(traces=len(t.TRACES), centres=[float(v) for v in out[0].centres],
-                          store=str(t.exported_store()), lowered=count("/jax/core/compile/jaxpr_to_mlir_module_duration"),
+                          store=str(t.exported_store()),
+                          lowered=count("/jax/core/compile/jaxpr_to_mlir_module_duration"),
                           loaded=count(t.exported.LOAD_EVENT))))
 """
 
