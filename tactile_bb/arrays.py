@@ -5,7 +5,8 @@ program per shape and dtype (a 'stage', a 'broadcast_in_dim'), and every new pro
 traces, lowers and looks it up again: dozens of them made 0.3 s of a second
 ``tactile-bb map``'s compiling on a 2-core CPU. ``jax.device_put`` of a NumPy array
 compiles nothing and gives the same array (dtype canonicalised as ``jnp.asarray``
-does: float64 becomes float32 unless x64 is on).
+does: float64 becomes float32 unless x64 is on), a copy as ``jnp.asarray`` makes one
+(``may_alias=False``: the host array may be changed later).
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ def device_array(x, dtype=None) -> jax.Array:
         return x
     if dtype is None:
         # A Python number stays weakly typed, as jnp.asarray keeps it.
-        return jax.device_put(x if isinstance(x, (bool, int, float, complex)) else np.asarray(x))
-    return jax.device_put(np.asarray(x).astype(jax.dtypes.canonicalize_dtype(dtype), copy=False))
+        return jax.device_put(x if isinstance(x, (bool, int, float, complex)) else np.asarray(x), may_alias=False)
+    return jax.device_put(np.asarray(x).astype(jax.dtypes.canonicalize_dtype(dtype), copy=False), may_alias=False)
 
 
 def device_full(shape, value, dtype) -> jax.Array:
