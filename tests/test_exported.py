@@ -44,6 +44,22 @@ def store(tmp_path):
     use_exported_store(previous)
 
 
+@pytest.fixture
+def xla_compiles_here(tmp_path):
+    """An empty compilation cache for the test, so that XLA compiles its programs in
+    this process: a test that ran the command line before, in this worker, lets the
+    suite's cache keep even the smallest programs, and a program loaded from there is
+    one the store must not keep compiled."""
+    from jax._src import compilation_cache  # jax's own tests reset the cache this way
+
+    previous = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla_cache"))
+    compilation_cache.reset_cache()
+    yield
+    jax.config.update("jax_compilation_cache_dir", previous)
+    compilation_cache.reset_cache()
+
+
 def _inputs(n=5):
     return jax.random.key(3), Scene(jnp.linspace(0.0, 1.0, n), 4), jnp.float32(0.5)
 
@@ -134,7 +150,7 @@ def test_inside_another_trace_the_function_is_inlined(store):
     assert not list(store.glob(f"*{SUFFIX}"))
 
 
-def test_the_store_keeps_to_its_size_dropping_the_least_recently_used(tmp_path):
+def test_the_store_keeps_to_its_size_dropping_the_least_recently_used(tmp_path, xla_compiles_here):
     previous = exported_store()
     try:
         folder = use_exported_store(tmp_path / "small")
@@ -200,7 +216,7 @@ def test_a_second_process_runs_the_first_ones_program_untraced(tmp_path):
     assert third["centres"] == fourth["centres"] == first["centres"]
 
 
-def test_an_entry_keeps_a_compiled_program_only_where_xla_compiled_it(store, monkeypatch):
+def test_an_entry_keeps_a_compiled_program_only_where_xla_compiled_it(store, monkeypatch, xla_compiles_here):
     import pickle
 
     key, scene, scale = _inputs()
