@@ -146,14 +146,14 @@ def bench_sampler(chains, quick):
     problem, board = sampler_problem()
     config = SamplerConfig()
     # The baselines first, on an idle machine: straight after a big JAX run, XLA's
-    # worker threads still hold the cores for a while and halve the NumPy rate.
-    baselines = baseline_rows(problem, board, config, quick)
+    # worker threads still hold the cores for a while and halve the NumPy rate. Their
+    # rows come first too, so a run cut short during a big batch keeps them.
+    yield from baseline_rows(problem, board, config, quick)
     for n in chains:
         # Enough steps that every move type is drawn many times; fewer for big batches.
         steps = 200 if (quick or n >= 1024) else 500
         rate = sampler_rate(problem, board, n, steps, config, repeats=1 if n >= 1024 else 3)
         yield ("sampler_proposals", n, rate, "proposals/s")
-    yield from baselines
 
 
 def _ess_rows(prefix, batch, log_joint, num_tables, seconds):
@@ -180,7 +180,8 @@ def _ess_rows(prefix, batch, log_joint, num_tables, seconds):
 def bench_mixing(quick, chains=None):
     """Effective samples per second at beta = 1 on the benchmark's scene (started from
     its board): the JAX sampler at each chain count, the baselines on one chain
-    (NumPy) and one chain per core (Numba). ESS is ArviZ's bulk ESS over chains."""
+    (NumPy) and one chain per core (Numba). ESS is ArviZ's bulk ESS over chains. Rows
+    are yielded as they are measured, so a run cut short keeps the first ones."""
     import os
 
     from tactile_bb.inference.reference import numba
@@ -189,11 +190,11 @@ def bench_mixing(quick, chains=None):
     config = SamplerConfig()
     steps = 400 if quick else 2000
     run = reference_chains(0, problem, board, config, steps, 1, backend="numpy")
-    rows = _ess_rows("sampler_ess_per_s_reference", 1, run.log_joint, run.num_tables, run.seconds)
+    yield from _ess_rows("sampler_ess_per_s_reference", 1, run.log_joint, run.num_tables, run.seconds)
     if numba is not None:
         cores = os.cpu_count() or 1
         run = reference_chains(0, problem, board, config, 20 * steps, 4 * cores, backend="numba")
-        rows += _ess_rows("sampler_ess_per_s_numba", cores, run.log_joint, run.num_tables, run.seconds)
+        yield from _ess_rows("sampler_ess_per_s_numba", cores, run.log_joint, run.num_tables, run.seconds)
     gpu = jax.devices()[0].platform != "cpu"
     for n in chains or ([1, 64, 1024, 8192] + ([65536] if gpu else [])):
         n_steps = (steps // 2 if n >= 8192 else steps) if n >= 1024 else 5 * steps
@@ -203,8 +204,7 @@ def bench_mixing(quick, chains=None):
         log_joint, num_tables = (np.asarray(x).T for x in fn(jax.random.key(1), problem, board))
         if n == 1:  # ESS over chains needs a chain axis: one chain is one row
             log_joint, num_tables = log_joint.reshape(1, -1), num_tables.reshape(1, -1)
-        rows += _ess_rows("sampler_ess_per_s", n, log_joint, num_tables, seconds)
-    return rows
+        yield from _ess_rows("sampler_ess_per_s", n, log_joint, num_tables, seconds)
 
 
 def paper_map_batch(settings):
