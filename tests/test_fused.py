@@ -102,8 +102,8 @@ def test_local_deltas_match_the_full_log_joint(spreads, classes):
     arena = ArenaBoard.empty(4, 8, 8, PARAMS)
     board = set_table(arena.board, 0, TableRow(jnp.array([4.0, 3.0, 0.1]), PARAMS.table_size, jnp.zeros(()), jnp.asarray(True)))
     arena = ArenaBoard(board, arena.wall_pose.at[0].set(jnp.array([1.0, 0.02, 1.55])), arena.wall_active.at[0].set(True))
-    sums = shapelet_cause_sums(model, arena, data.shapelets)
-    lj = arena_log_joint(model, arena, data)
+    # The compiled full pass (the table moves' signature), not op by op.
+    lj, _, sums, _, _ = _recomputed(model, data, arena, jnp.zeros(data.shapelets.capacity), None)
     checked = 0
     # Leg, wall, table and leg-wall swap steps in turn; the swaps trade leg 0 for piece
     # 5 and back, leg 2 for piece 6, and the first piece for a leg in slot 4.
@@ -252,14 +252,17 @@ def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
     # (normals +y) puts its piece on its +y side; a leg far from any report, uniformly.
     model, data = _scene()
     problem, config = F.FusedProblem(model, data), F.FusedConfig()
-    at_wall = np.asarray(F.swap_side_probabilities(problem, jnp.array([1.0, -0.25, 0.0]), config))
+    # Compiled, each once: op by op they compiled some 100 small programs.
+    sides = jax.jit(lambda leg: F.swap_side_probabilities(problem, leg, config))
+    at_wall = np.asarray(sides(jnp.array([1.0, -0.25, 0.0])))
     assert np.argmax(at_wall) == 1 and at_wall[1] > 0.95, at_wall
-    nowhere = np.asarray(F.swap_side_probabilities(problem, jnp.array([8.0, -2.0, 0.3]), config))
+    nowhere = np.asarray(sides(jnp.array([8.0, -2.0, 0.3])))
     np.testing.assert_allclose(nowhere, 0.25)
     # The heading density given the leg is normalised over a turn.
-    phi = jnp.linspace(-math.pi, math.pi, 20001)[:-1]
-    density = jnp.exp(jax.vmap(lambda p: F.log_swap_heading(problem, jnp.array([1.0, -0.25, 0.0]), p, config))(phi))
-    np.testing.assert_allclose(float(jnp.sum(density) * (2 * math.pi / 20000)), 1.0, rtol=1e-6)
+    phi = np.linspace(-math.pi, math.pi, 20001)[:-1]
+    log_heading = jax.jit(jax.vmap(lambda p: F.log_swap_heading(problem, jnp.array([1.0, -0.25, 0.0]), p, config)))
+    density = np.exp(np.asarray(log_heading(phi)))
+    np.testing.assert_allclose(float(np.sum(density) * (2 * math.pi / 20000)), 1.0, rtol=1e-6)
 
 
 def test_the_leg_wall_swap_runs_in_the_scene(scene_runs):

@@ -220,8 +220,9 @@ def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     assert board.table_pose.dtype == jnp.float32 and shapelets.xy.dtype == jnp.float32
     batch = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)
     polished = jax.tree.map(lambda x: x[0], polish_tables(params, batch(board), batch(shapelets)))
-    before = float(log_joint(params, board, shapelets))
-    after = float(log_joint(params, polished, shapelets))
+    full = jax.jit(log_joint)  # compiled once: op by op it compiled some 200 small programs
+    before = float(full(params, board, shapelets))
+    after = float(full(params, polished, shapelets))
     assert np.isfinite(after) and after > before + 1.0
     assert np.abs(np.asarray(polished.table_pose[0]) - start).max() > 1e-3
 

@@ -131,7 +131,8 @@ def test_caches_drift_little_in_float32_between_refreshes():
     problem = f32(Problem.around(params, shapelets))
     config = SamplerConfig(refresh_every=10**6)
     num_chains, num_steps = 16, 2 * SamplerConfig().refresh_every
-    states = tbb.inference.init_states(problem, board, (num_chains,), config)
+    # Compiled: op by op, the start's full log-joint compiled some 200 small programs.
+    states = jax.jit(lambda p, b: tbb.inference.init_states(p, b, (num_chains,), config))(problem, board)
     betas = jnp.ones(num_chains, jnp.float32)
     run = jax.jit(lambda s, k: jax.lax.scan(
         lambda s, kk: (tbb.inference.blackboard_step(kk, s, problem, betas, config)[0], None), s,
