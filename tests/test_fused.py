@@ -556,6 +556,33 @@ def test_arena_data_bins_in_index_order_and_keeps_its_reports():
         arena_data(xy[:10], theta[:10], mask[:10], free, DOMAIN, 1.0, base=data.shapelets)
 
 
+def test_the_raster_marks_exactly_the_cells_of_its_sample_points():
+    # The definition, point by point: every segment sampled at the longest one's
+    # quarter-cell spacing, a cell free where a sample falls. Segments off the
+    # raster, across its edge, of zero length, and a Fortran-ordered ``into``.
+    rng = np.random.default_rng(3)
+    start = rng.uniform(-2.0, 12.0, (3000, 2))
+    end = start + rng.normal(0.0, 0.8, (3000, 2)) * (rng.uniform(size=(3000, 1)) > 0.1)
+    resolution = 0.05
+    want = np.zeros(np.asarray(rasterise_free_space(start[:0], end[:0], DOMAIN, resolution).free).shape, bool)
+    steps = int(np.ceil(np.linalg.norm(end - start, axis=-1).max() / (resolution / 4))) + 1
+    points = (start[:, None] + np.linspace(0.0, 1.0, steps)[None, :, None] * (end - start)[:, None]).reshape(-1, 2)
+    ij = np.floor((points - np.asarray(DOMAIN)[[0, 2]]) / resolution).astype(int)
+    on = (ij >= 0).all(1) & (ij < want.shape).all(1)
+    want[ij[on, 0], ij[on, 1]] = True
+    assert 0 < want.sum() < want.size and not on.all()
+    np.testing.assert_array_equal(np.asarray(rasterise_free_space(start, end, DOMAIN, resolution).free), want)
+    # Grown in two calls (each samples at its own longest segment's spacing): the
+    # union of the two rasters, marked in place whatever ``into``'s memory order.
+    halves = [np.asarray(rasterise_free_space(start[part], end[part], DOMAIN, resolution).free)
+              for part in (slice(0, 1500), slice(1500, None))]
+    into = np.zeros(want.shape, bool, order="F")
+    rasterise_free_space(start[:1500], end[:1500], DOMAIN, resolution, into=into)
+    grown = rasterise_free_space(start[1500:], end[1500:], DOMAIN, resolution, into=into)
+    np.testing.assert_array_equal(into, halves[0] | halves[1])
+    np.testing.assert_array_equal(np.asarray(grown.free), into)
+
+
 def test_a_raster_grown_in_place_leaves_the_ones_sent_before_alone():
     host = np.array(rasterise_free_space(np.zeros((0, 2)), np.zeros((0, 2)), DOMAIN).free)
     first = rasterise_free_space(np.array([[0.0, 0.0]]), np.array([[2.0, 0.0]]), DOMAIN, into=host)

@@ -197,19 +197,20 @@ def rasterise_free_space(segments_start: np.ndarray, segments_end: np.ndarray, d
     if into is not None and into.shape != (hx, hy):
         raise ValueError(f"into: a raster of shape {(hx, hy)} for this domain, got {into.shape}")
     free = np.zeros((hx, hy), bool) if into is None else into
-
-    def mark(points):
-        ij = np.floor((points - origin) / resolution).astype(int)
-        ok = (ij[:, 0] >= 0) & (ij[:, 0] < hx) & (ij[:, 1] >= 0) & (ij[:, 1] < hy)
-        free[ij[ok, 0], ij[ok, 1]] = True
-
     start, end = np.asarray(segments_start, float).reshape(-1, 2), np.asarray(segments_end, float).reshape(-1, 2)
     length = np.linalg.norm(end - start, axis=-1)
     steps = int(math.ceil(max(float(length.max()) if len(length) else 0.0, resolution) / (resolution / 4))) + 1
     t = np.linspace(0.0, 1.0, steps)
-    for chunk in range(0, len(start), 4096):
-        a, b = start[chunk:chunk + 4096], end[chunk:chunk + 4096]
-        mark((a[:, None] + t[None, :, None] * (b - a)[:, None]).reshape(-1, 2))
+    # Blocks of segments small enough to stay in cache; each coordinate on its own.
+    for chunk in range(0, len(start), 1024):
+        a, b = start[chunk:chunk + 1024], end[chunk:chunk + 1024]
+        i = np.floor((a[:, None, 0] + t * (b - a)[:, None, 0] - origin[0]) / resolution)
+        j = np.floor((a[:, None, 1] + t * (b - a)[:, None, 1] - origin[1]) / resolution)
+        ok = (i >= 0) & (i < hx) & (j >= 0) & (j < hy)
+        flat = i * hy + j
+        # About four points fall in each cell: mark a cell once per run of them.
+        ok[:, 1:] &= ~(ok[:, :-1] & (flat[:, 1:] == flat[:, :-1]))
+        np.put(free, flat[ok].astype(np.intp), True)  # in place, whatever ``into``'s layout
     # A copy of ``into``: on a CPU the device array may alias host memory marked later.
     return FreeSpace(device_array(free if into is None else free.copy()), device_array(origin, float_dtype()),
                      float(resolution))
