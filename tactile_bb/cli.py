@@ -70,6 +70,7 @@ def _noise(spec: str):
 
 
 def cmd_map(args) -> int:
+    from tactile_bb.exported import preload_seconds
     from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.mapping.fused import FusedSettings, checkpoint_name, run_fused_mapping
@@ -122,7 +123,7 @@ def cmd_map(args) -> int:
               f"{settings.max_legs} legs) and were rejected (MappingSettings sets the capacities)")
     if args.mode == "paper":
         write_json(out / "map.json", {"per_pose": result.map_tables()})
-        write_json(out / "metrics.json", result.metrics)
+        write_json(out / "metrics.json", {**result.metrics, "background_load_s": preload_seconds()})
         montage(result, out / "map.png")
         print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}")
         return 0
@@ -133,7 +134,8 @@ def cmd_map(args) -> int:
                                   checkpoint=checkpoint, resume=args.resume)
     f = fused.metrics
     write_json(out / "map.json", {**fused.to_json(), "per_pose": result.map_tables()})
-    write_json(out / "metrics.json", {**f, "per_pose": result.metrics})
+    # Programs loaded while other work ran: not in stage_compile_s, which counts the waits.
+    write_json(out / "metrics.json", {**f, "per_pose": result.metrics, "background_load_s": preload_seconds()})
     fused_map_figure(fused, out / "map.png")
     montage(result, out / "per_pose.png")
 
@@ -405,8 +407,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _session_key(args) -> str:
+    """What decides the programs a command runs: its arguments but where it writes and
+    the seed (a map of another seed runs the same programs, or nearly)."""
+    return repr(sorted((k, repr(v)) for k, v in vars(args).items() if k not in ("fn", "out", "resume", "seed")))
+
+
 def main(argv=None) -> int:
     from tactile_bb.compilation import use_compilation_cache, use_quick_cpu_compilation
+    from tactile_bb.exported import preloading
     from tactile_bb.parallel import use_cpu_cores
 
     args = build_parser().parse_args(argv)
@@ -414,7 +423,8 @@ def main(argv=None) -> int:
     use_cpu_cores(warn=False)  # batches spread over every CPU core (no effect on a GPU or once JAX started)
     use_compilation_cache()  # later runs load what a first run compiled
     try:
-        return args.fn(args)
+        with preloading(_session_key(args)):  # a run like the last loads its programs in the background
+            return args.fn(args)
     except ValueError as e:  # a bad argument or input, named in the message
         from tactile_bb.checkpoint import CheckpointError
 

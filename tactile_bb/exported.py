@@ -31,10 +31,19 @@ entry that cannot be read is replaced, a function that cannot be exported (a hos
 callback, a static argument that cannot be pickled) runs as ``eqx.filter_jit``
 would, and the store keeps at most ``max_bytes`` (the entries used least recently go
 first).
+
+Within ``preloading(key)`` (the command line opens one per command, keyed by its
+arguments) the compiled programs that the last session of ``key`` used are loaded
+on a background thread, in the order it used them, while this session works: a
+second ``tactile-bb map`` loads the fused map's program (1.3-1.6 s on a 2-core CPU)
+while the per-pose map runs. A program is still timed as ``LOAD_EVENT``, for as
+long as the session waited on it; the background thread's own loads are timed as
+``PRELOAD_EVENT`` and summed by ``preload_seconds``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -44,6 +53,7 @@ import time
 import warnings
 import zlib
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -59,14 +69,19 @@ from tactile_bb.files import atomic_write
 SUFFIX = ".jaxexport"
 # JAX's own timings see no compile when a stored executable loads: the load is timed here.
 LOAD_EVENT = "/tactile_bb/exported/executable_load_duration"
+PRELOAD_EVENT = "/tactile_bb/exported/executable_preload_duration"
 DEFAULT_MAX_BYTES = 512 * 2**20
+# An entry is two pickles: the compiled program's bytes (read without importing
+# anything, so a background thread can load it), then the rest. Part of every key.
+ENTRY_FORMAT = 2
+PROGRAMS_SUFFIX = ".programs"  # a session's list of the entries it used, in order
 # Libraries whose Python code runs while a program is traced.
 TRACED_LIBRARIES = ("jax", "jaxlib", "numpy", "equinox", "optimistix", "lineax")
 # JAX settings that change what a trace produces.
 TRACE_FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
 
-_store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES}
+_store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES, "preloader": None}
 
 
 def use_exported_store(folder: str | os.PathLike | None, max_bytes: int = DEFAULT_MAX_BYTES) -> Path | None:
@@ -208,7 +223,7 @@ class ExportedJit:
                                      protocol=4)
         except Exception:  # noqa: BLE001 (a static argument that cannot be pickled has no stable key)
             return None
-        digest = hashlib.sha256(source_digest().encode() + described).hexdigest()
+        digest = hashlib.sha256(f"{source_digest()} format {ENTRY_FORMAT}".encode() + described).hexdigest()
         stem = "".join(c if c.isalnum() or c == "_" else "_" for c in self._name)
         return folder / f"{stem}-{digest[:40]}{SUFFIX}"
 
@@ -216,13 +231,18 @@ class ExportedJit:
         path = self._path(folder, treedef, static, signature)
         if path is None:
             return None
+        preloader = _store["preloader"]
+        if preloader is not None:
+            preloader.note_use(path)
         if path.exists():
             try:
                 start = time.perf_counter()
-                entry = pickle.loads(path.read_bytes())
+                executable, entry = _read_entry(path)
                 out_treedef = jax.tree.structure(entry["out_skeleton"])
                 os.utime(path)  # recently used: evicted last
-                call = _load_executable(entry.get("executable"))
+                call = preloader.take(path) if preloader is not None else None
+                if call is None:
+                    call = _load_executable(executable)
                 if call is not None:
                     jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - start,
                                                               fun_name=f"jit({self._name})")
@@ -249,9 +269,9 @@ class ExportedJit:
             # of Equinox modules unpickles with sentinels Equinox no longer recognises.
             skeleton = jax.tree.unflatten(held["out_treedef"], [0] * held["out_treedef"].num_leaves)
             compiled, fresh = _compile(self._caller(exported), leaves)
-            blob = pickle.dumps({"exported": bytes(exported.serialize()), "out_skeleton": skeleton,
-                                 "out_static": held["out_static"],
-                                 "executable": _dump_executable(compiled) if fresh else None}, protocol=4)
+            blob = pickle.dumps(_dump_executable(compiled) if fresh else None, protocol=4) + pickle.dumps(
+                {"exported": bytes(exported.serialize()), "out_skeleton": skeleton, "out_static": held["out_static"]},
+                protocol=4)
         except Exception as err:  # noqa: BLE001 (what cannot be exported still runs, compiled as before)
             warnings.warn(f"{self._name}: not kept in the exported-program store ({type(err).__name__}: {err})",
                           stacklevel=3)
@@ -315,6 +335,101 @@ def _load_executable(blob: bytes | None):
                                                      execution_devices=[devices[i] for i in device_ids])
 
 
+class _BytesOnly(pickle.Unpickler):
+    """Unpickles plain data only: no class is looked up (or imported)."""
+
+    def find_class(self, module, name):
+        raise pickle.UnpicklingError(f"an entry's compiled program refers to {module}.{name}")
+
+
+def _read_executable(path: Path) -> bytes | None:
+    with path.open("rb") as f:
+        return _BytesOnly(f).load()
+
+
+def _read_entry(path: Path) -> tuple[bytes | None, dict]:
+    with path.open("rb") as f:
+        return _BytesOnly(f).load(), pickle.load(f)
+
+
+class _Preloader:
+    """Loads the compiled programs a session's ``manifest`` lists, on one background
+    thread started by the first program asked for (JAX is running by then, so a
+    ``jax.distributed`` job has been joined), and writes the entries this session
+    used into it."""
+
+    def __init__(self, folder: Path, manifest: Path):
+        self.folder, self.manifest = folder, manifest
+        try:
+            self.listed = manifest.read_text().split()
+        except OSError:  # a first session, or a list that cannot be read: nothing to preload
+            self.listed = []
+        self.used: list[str] = []
+        self.seconds = 0.0
+        self._pool: ThreadPoolExecutor | None = None
+        self._futures: dict[str, Future] = {}
+
+    def note_use(self, path: Path) -> None:
+        if path.parent == self.folder and path.name not in self.used:
+            self.used.append(path.name)
+        if self._pool is None and self.listed:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="tactile_bb-preload")
+            self._futures = {name: self._pool.submit(self._load, self.folder / name) for name in self.listed}
+
+    def _load(self, path: Path):
+        start = time.perf_counter()
+        try:
+            call = _load_executable(_read_executable(path))
+        except Exception:  # noqa: BLE001 (gone, damaged or foreign: the session reads it itself and says so)
+            call = None
+        duration = time.perf_counter() - start
+        self.seconds += duration
+        jax.monitoring.record_event_duration_secs(PRELOAD_EVENT, duration, fun_name=path.name)
+        return call
+
+    def take(self, path: Path):
+        """The program loaded from ``path`` in the background (waiting for it), or None."""
+        future = self._futures.pop(path.name, None) if path.parent == self.folder else None
+        return None if future is None else future.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self._futures.clear()
+        if self.used and self.used != self.listed:
+            try:
+                atomic_write(self.manifest, lambda f: f.write("\n".join(self.used) + "\n"))
+            except OSError as err:
+                warnings.warn(f"exported-program store: cannot write {self.manifest} ({err.strerror or err})",
+                              stacklevel=3)
+
+
+@contextlib.contextmanager
+def preloading(key: str):
+    """Within: the compiled programs the last session of ``key`` used load on a
+    background thread while this one works (no effect where the store is off); the
+    programs this session uses become the list for the next session of ``key``."""
+    folder = _store["folder"]
+    if folder is None or _store["preloader"] is not None:  # off, or inside another session
+        yield
+        return
+    manifest = folder / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}{PROGRAMS_SUFFIX}"
+    preloader = _store["preloader"] = _Preloader(folder, manifest)
+    try:
+        yield
+    finally:
+        _store["preloader"] = None
+        preloader.close()
+        _store["preloaded_s"] = _store.get("preloaded_s", 0.0) + preloader.seconds
+
+
+def preload_seconds() -> float:
+    """Seconds spent loading programs on background threads in this process, sessions
+    ended and running."""
+    running = _store["preloader"]
+    return _store.get("preloaded_s", 0.0) + (running.seconds if running is not None else 0.0)
+
+
 def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_argnums: tuple[int, ...] | None = None):
     """``ExportedJit(fn)``; as a decorator with or without arguments. ``name`` starts
     the store's file names; ``static_argnums`` gives ``jax.jit``'s treatment of the
@@ -325,4 +440,5 @@ def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_
     return ExportedJit(fn, name, static_argnums)
 
 
-__all__ = ["LOAD_EVENT", "ExportedJit", "exported_jit", "exported_store", "source_digest", "use_exported_store"]
+__all__ = ["LOAD_EVENT", "PRELOAD_EVENT", "ExportedJit", "exported_jit", "exported_store", "preload_seconds",
+           "preloading", "source_digest", "use_exported_store"]

@@ -1,11 +1,13 @@
 """The exported-program store: a stored program runs without tracing and gives the
 bits the traced one gives; everything that determines a program keys it (static
 arguments, shapes, the package's source); a damaged entry is replaced, a function
-that cannot be exported still runs, and the store keeps to its size."""
+that cannot be exported still runs, and the store keeps to its size. A session loads
+the programs the last session of its key used on a background thread."""
 
 import subprocess
 import sys
 import textwrap
+import threading
 
 import equinox as eqx
 import jax
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 
 from tactile_bb import exported
-from tactile_bb.exported import SUFFIX, ExportedJit, exported_store, use_exported_store
+from tactile_bb.exported import PRELOAD_EVENT, PROGRAMS_SUFFIX, SUFFIX, ExportedJit, exported_store, use_exported_store
 
 TRACES: list[str] = []  # one entry per trace of the functions below
 
@@ -217,17 +219,15 @@ def test_a_second_process_runs_the_first_ones_program_untraced(tmp_path):
 
 
 def test_an_entry_keeps_a_compiled_program_only_where_xla_compiled_it(store, monkeypatch, xla_compiles_here):
-    import pickle
-
     key, scene, scale = _inputs()
     expected = ExportedJit(scatter)(key, scene, scale, 0.25)
     (path,) = store.glob(f"*{SUFFIX}")
-    assert pickle.loads(path.read_bytes())["executable"] is not None
+    assert exported._read_entry(path)[0] is not None
     path.unlink()
     real = exported._compile
     monkeypatch.setattr(exported, "_compile", lambda jitted, leaves: (real(jitted, leaves)[0], False))
     assert _same(ExportedJit(scatter)(key, scene, scale, 0.25), expected)
-    assert pickle.loads(path.read_bytes())["executable"] is None
+    assert exported._read_entry(path)[0] is None
     assert _same(ExportedJit(scatter)(key, scene, scale, 0.25), expected)  # from the StableHLO
 
 
@@ -257,3 +257,59 @@ def test_the_compilation_cache_brings_the_store_unless_it_is_turned_off(monkeypa
         assert use_compilation_cache() == folder and exported_store() == folder / "exported"
     finally:
         use_exported_store(previous)
+
+
+def test_a_session_loads_the_programs_the_last_one_of_its_key_used_in_the_background(
+        store, monkeypatch, xla_compiles_here):
+    """The second session of a key takes its program from the background thread, with
+    the traced bits, and times its wait as the load; a session of another key loads
+    nothing in the background."""
+    events, loaded_on = [], []
+    real_load = exported._load_executable
+
+    def load(blob):
+        loaded_on.append(threading.current_thread().name)
+        return real_load(blob)
+
+    def listener(event, duration, fun_name="", **_):
+        events.append((event, fun_name))
+
+    key, scene, scale = _inputs()
+    with exported.preloading("map --seed 1"):
+        expected = ExportedJit(scatter)(key, scene, scale, 0.25)
+    (entry,) = store.glob(f"*{SUFFIX}")
+    (listed,) = store.glob(f"*{PROGRAMS_SUFFIX}")
+    assert listed.read_text().split() == [entry.name]
+    monkeypatch.setattr(exported, "_load_executable", load)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        with exported.preloading("map --seed 2"):
+            other = ExportedJit(scatter)(key, scene, scale, 0.25)
+        assert loaded_on == ["MainThread"] and not [e for e, _ in events if e == PRELOAD_EVENT]
+        before = exported.preload_seconds()
+        with exported.preloading("map --seed 1"):
+            out = ExportedJit(scatter)(key, scene, scale, 0.25)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    # The second session of the key loaded on the background thread only.
+    assert len(loaded_on) == 2 and loaded_on[1].startswith("tactile_bb-preload")
+    assert [f for e, f in events if e == PRELOAD_EVENT] == [entry.name]
+    assert [f for e, f in events if e == exported.LOAD_EVENT] == ["jit(scatter)", "jit(scatter)"]
+    assert exported.preload_seconds() > before
+    assert _same(out, expected) and _same(other, expected)
+    assert listed.read_text().split() == [entry.name]
+
+
+def test_a_listed_entry_gone_or_damaged_is_read_as_without_the_list(store, xla_compiles_here):
+    key, scene, scale = _inputs()
+    with exported.preloading("map"):
+        expected = ExportedJit(scatter)(key, scene, scale, 0.25)
+    (listed,) = store.glob(f"*{PROGRAMS_SUFFIX}")
+    (entry,) = store.glob(f"*{SUFFIX}")
+    listed.write_text(f"gone{SUFFIX}\n{entry.name}\n")
+    entry.write_bytes(entry.read_bytes()[:100])
+    with pytest.warns(UserWarning, match="unreadable"), exported.preloading("map"):
+        out = ExportedJit(scatter)(key, scene, scale, 0.25)
+    assert _same(out, expected)
+    assert len(entry.read_bytes()) > 100  # exported anew
+    assert listed.read_text().split() == [entry.name]  # the list names what the session used
