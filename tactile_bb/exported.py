@@ -81,7 +81,7 @@ TRACED_LIBRARIES = ("jax", "jaxlib", "numpy", "equinox", "optimistix", "lineax")
 TRACE_FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
 
-_store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES, "preloader": None}
+_store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES, "preloader": None, "preloaded_s": 0.0}
 
 
 def use_exported_store(folder: str | os.PathLike | None, max_bytes: int = DEFAULT_MAX_BYTES) -> Path | None:
@@ -420,14 +420,14 @@ def preloading(key: str):
     finally:
         _store["preloader"] = None
         preloader.close()
-        _store["preloaded_s"] = _store.get("preloaded_s", 0.0) + preloader.seconds
+        _store["preloaded_s"] += preloader.seconds
 
 
 def preload_seconds() -> float:
     """Seconds spent loading programs on background threads in this process, sessions
     ended and running."""
     running = _store["preloader"]
-    return _store.get("preloaded_s", 0.0) + (running.seconds if running is not None else 0.0)
+    return _store["preloaded_s"] + (running.seconds if running is not None else 0.0)
 
 
 def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_argnums: tuple[int, ...] | None = None):
