@@ -364,6 +364,51 @@ def bench_map(quick):
     return rows
 
 
+def cli_map(cache_dir, out, quick: bool) -> tuple[float, float]:
+    """Wall seconds of one ``tactile-bb map --arena paper`` in a fresh process on the
+    cache folder ``cache_dir``, and the seconds its two maps spent compiling (both
+    ``stage_compile_s`` of ``metrics.json`` summed)."""
+    import os
+    import subprocess
+
+    from tactile_bb.compilation import ENV_EXPORTED
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
+    env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
+    command = [sys.executable, "-m", "tactile_bb.cli", "map", "--arena", "paper", "--out", str(out)]
+    start = time.perf_counter()
+    done = subprocess.run(command + (["--fast"] if quick else []), env=env, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - start
+    if done.returncode:
+        raise RuntimeError(done.stderr[-2000:])
+    metrics = json.loads((Path(out) / "metrics.json").read_text())
+    return wall, sum(metrics["stage_compile_s"].values()) + sum(metrics["per_pose"]["stage_compile_s"].values())
+
+
+def bench_cli(quick):
+    """The README's main command as a user runs it: a first run on an empty cache
+    folder, then a second (``cli_map_second``), which loads the programs the first
+    used on a background thread while it works, and beside it, in the same call, a
+    second run with the list of those programs moved away (``_no_preload``): each
+    with the seconds it spent compiling (``_compile``, ``stage_compile_s`` of both
+    maps)."""
+    import tempfile
+
+    from tactile_bb.exported import PROGRAMS_SUFFIX
+
+    with tempfile.TemporaryDirectory(prefix="tactile_bb_bench_cache_") as cache, \
+            tempfile.TemporaryDirectory(prefix="tactile_bb_bench_out_") as out:
+        wall, compiling = cli_map(cache, Path(out) / "first", quick)
+        yield from [("cli_map_first", 400, wall, "s"), ("cli_map_first_compile", 400, compiling, "s")]
+        wall, compiling = cli_map(cache, Path(out) / "second", quick)
+        yield from [("cli_map_second", 400, wall, "s"), ("cli_map_second_compile", 400, compiling, "s")]
+        for listed in (Path(cache) / "exported").glob(f"*{PROGRAMS_SUFFIX}"):
+            listed.unlink()
+        wall, compiling = cli_map(cache, Path(out) / "third", quick)
+        yield from [("cli_map_second_no_preload", 400, wall, "s"),
+                    ("cli_map_second_no_preload_compile", 400, compiling, "s")]
+
+
 def bench_compile(quick):
     """Where a first 400-pose map's compile time goes: for each compiled stage of
     ``run_mapping`` (contacts, inference, polish), tracing and lowering to StableHLO,
@@ -661,6 +706,7 @@ BENCHES = {
     "mixing": bench_mixing,
     "time_to_map": bench_time_to_map,
     "map": bench_map,
+    "cli": bench_cli,
     "compile": bench_compile,
     "fused_map": bench_fused_map,
     "fused_moves": bench_fused_moves,
