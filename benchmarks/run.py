@@ -303,21 +303,30 @@ print(*times)
 """
 
 
+def fresh_process_env(cache_dir, exported: bool = True) -> dict[str, str]:
+    """This process's environment for a fresh process whose cache folder is
+    ``cache_dir`` (as ``TACTILE_BB_CACHE_DIR`` gives the command line); without
+    ``exported`` the exported-program store is off."""
+    import os
+
+    from tactile_bb.compilation import ENV_DIR, ENV_EXPORTED
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
+    env[ENV_DIR] = str(cache_dir)
+    if not exported:
+        env[ENV_EXPORTED] = "off"
+    return env
+
+
 def first_and_second(mode: str, quick: bool, cache_dir, xla_flags: str | None = None,
                      exported: bool = True) -> tuple[float, float]:
     """Wall times of a first and a second map (seeds 0, 1) in a fresh process whose
     persistent compilation cache is ``cache_dir`` (as the command line runs them),
     with ``XLA_FLAGS`` replaced by ``xla_flags`` if given; without ``exported`` the
     exported-program store is off (every program traced in the process)."""
-    import os
     import subprocess
 
-    from tactile_bb.compilation import ENV_EXPORTED
-
-    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
-    env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
-    if not exported:
-        env[ENV_EXPORTED] = "off"
+    env = fresh_process_env(cache_dir, exported)
     if xla_flags is not None:
         env["XLA_FLAGS"] = xla_flags
     out = subprocess.run([sys.executable, "-c", _FIRST_AND_SECOND, mode, "quick" if quick else "full"], env=env,
@@ -368,13 +377,9 @@ def cli_map(cache_dir, out, quick: bool) -> tuple[float, float]:
     """Wall seconds of one ``tactile-bb map --arena paper`` in a fresh process on the
     cache folder ``cache_dir``, and the seconds its two maps spent compiling (both
     ``stage_compile_s`` of ``metrics.json`` summed)."""
-    import os
     import subprocess
 
-    from tactile_bb.compilation import ENV_EXPORTED
-
-    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
-    env["TACTILE_BB_CACHE_DIR"] = str(cache_dir)
+    env = fresh_process_env(cache_dir)
     command = [sys.executable, "-m", "tactile_bb.cli", "map", "--arena", "paper", "--out", str(out)]
     start = time.perf_counter()
     done = subprocess.run(command + (["--fast"] if quick else []), env=env, capture_output=True, text=True, check=False)
