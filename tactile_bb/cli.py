@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 from pathlib import Path
 
 MAX_SEED = 2**32 - 1  # PRNG keys and NumPy generators both take any seed up to here
@@ -70,7 +71,7 @@ def _noise(spec: str):
 
 
 def cmd_map(args) -> int:
-    from tactile_bb.exported import preload_seconds
+    from tactile_bb.exported import preload_seconds, preloads
     from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.mapping.fused import FusedSettings, checkpoint_name, run_fused_mapping
@@ -113,6 +114,15 @@ def cmd_map(args) -> int:
             return 0
     label = f"{noise.name} noise" if sensor is None else "physical sensor"
     print(f"mapping {num_poses} poses ({label}, seed {args.seed}, {args.mode} mode); the first run compiles ...", flush=True)
+    fused_map = None
+    if args.mode != "paper" and fused is None and not preloads():
+        # The two maps are independent: where their programs are to be compiled, the
+        # fused one runs beside the per-pose one, so that both compile at once (XLA's
+        # compiles leave the other cores idle). Each map's numbers are those it gives
+        # alone. A run like the last one loads its programs in the background instead,
+        # and keeps the maps one after the other.
+        fused_map = _beside(lambda: run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True,
+                                                      sensor=sensor, checkpoint=checkpoint, resume=args.resume))
     result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
     m = result.metrics
     print(f"per pose: precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
@@ -130,8 +140,9 @@ def cmd_map(args) -> int:
     from tactile_bb.plotting import fused_map_figure
 
     if fused is None:
-        fused = run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
-                                  checkpoint=checkpoint, resume=args.resume)
+        fused = fused_map() if fused_map is not None else run_fused_mapping(
+            arena, noise, args.seed, fused_settings, progress=True, sensor=sensor, checkpoint=checkpoint,
+            resume=args.resume)
     f = fused.metrics
     write_json(out / "map.json", {**fused.to_json(), "per_pose": result.map_tables()})
     # Programs loaded while other work ran: not in stage_compile_s, which counts the waits.
@@ -153,6 +164,30 @@ def cmd_map(args) -> int:
               "that many objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
+
+
+def _beside(work):
+    """``work()`` started on a thread of its own; the returned function waits for its
+    result, or raises what it raised. A daemon thread: an interrupted command does not
+    wait for it."""
+    outcome = {}
+
+    def run():
+        try:
+            outcome["result"] = work()
+        except BaseException as err:  # noqa: BLE001 (raised again in the waiting thread)
+            outcome["error"] = err
+
+    thread = threading.Thread(target=run, name="tactile_bb-beside", daemon=True)
+    thread.start()
+
+    def wait():
+        thread.join()
+        if "error" in outcome:
+            raise outcome["error"]
+        return outcome["result"]
+
+    return wait
 
 
 def _join_job(args):

@@ -49,6 +49,7 @@ import hashlib
 import os
 import pickle
 import platform
+import threading
 import time
 import warnings
 import zlib
@@ -356,7 +357,7 @@ class _Preloader:
     """Loads the compiled programs a session's ``manifest`` lists, on one background
     thread started by the first program asked for (JAX is running by then, so a
     ``jax.distributed`` job has been joined), and writes the entries this session
-    used into it."""
+    used into it (those of the main thread first, each thread's in order of use)."""
 
     def __init__(self, folder: Path, manifest: Path):
         self.folder, self.manifest = folder, manifest
@@ -368,13 +369,18 @@ class _Preloader:
         self.seconds = 0.0
         self._pool: ThreadPoolExecutor | None = None
         self._futures: dict[str, Future] = {}
+        self._lock = threading.Lock()  # programs may be asked for from several threads
+        self._beside: set[str] = set()  # entries first used on a thread beside the main one
 
     def note_use(self, path: Path) -> None:
-        if path.parent == self.folder and path.name not in self.used:
-            self.used.append(path.name)
-        if self._pool is None and self.listed:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="tactile_bb-preload")
-            self._futures = {name: self._pool.submit(self._load, self.folder / name) for name in self.listed}
+        with self._lock:
+            if path.parent == self.folder and path.name not in self.used:
+                self.used.append(path.name)
+                if threading.current_thread() is not threading.main_thread():
+                    self._beside.add(path.name)
+            if self._pool is None and self.listed:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="tactile_bb-preload")
+                self._futures = {name: self._pool.submit(self._load, self.folder / name) for name in self.listed}
 
     def _load(self, path: Path):
         start = time.perf_counter()
@@ -389,16 +395,20 @@ class _Preloader:
 
     def take(self, path: Path):
         """The program loaded from ``path`` in the background (waiting for it), or None."""
-        future = self._futures.pop(path.name, None) if path.parent == self.folder else None
+        with self._lock:
+            future = self._futures.pop(path.name, None) if path.parent == self.folder else None
         return None if future is None else future.result()
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
         self._futures.clear()
-        if self.used and self.used != self.listed:
+        # The main thread's programs first: a next session that runs the same work one
+        # piece after the other (nothing left to compile) asks for them first.
+        used = [n for n in self.used if n not in self._beside] + [n for n in self.used if n in self._beside]
+        if used and used != self.listed:
             try:
-                atomic_write(self.manifest, lambda f: f.write("\n".join(self.used) + "\n"))
+                atomic_write(self.manifest, lambda f: f.write("\n".join(used) + "\n"))
             except OSError as err:
                 warnings.warn(f"exported-program store: cannot write {self.manifest} ({err.strerror or err})",
                               stacklevel=3)
@@ -421,6 +431,13 @@ def preloading(key: str):
         _store["preloader"] = None
         preloader.close()
         _store["preloaded_s"] += preloader.seconds
+
+
+def preloads() -> bool:
+    """Whether this session loads the programs of a previous one in the background
+    (its work is then not compiled afresh)."""
+    running = _store["preloader"]
+    return running is not None and bool(running.listed)
 
 
 def preload_seconds() -> float:

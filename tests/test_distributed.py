@@ -155,7 +155,9 @@ def test_a_fused_map_split_over_two_processes_is_the_one_process_map(tmp_path):
     scores = [json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("alone", "job")]
     timing = ("stage_s", "stage_compile_s", "runtime_s", "per_pose")
     assert {k: v for k, v in scores[0].items() if k not in timing} == {k: v for k, v in scores[1].items() if k not in timing}
-    assert not (tmp_path / "job" / "checkpoint").exists()
+    # Each process keeps its own ladders' checkpoint (a resume of the job reads them).
+    assert sorted(p.name for p in (tmp_path / "job" / "checkpoint").glob("*.json")) == ["fused-0-of-2.json",
+                                                                                      "fused-1-of-2.json"]
 
 
 _CHECKPOINTED_MAP_WORKER = """

@@ -276,6 +276,7 @@ def test_a_session_loads_the_programs_the_last_one_of_its_key_used_in_the_backgr
 
     key, scene, scale = _inputs()
     with exported.preloading("map --seed 1"):
+        first_preloads = exported.preloads()  # a first session of its key: nothing to load
         expected = ExportedJit(scatter)(key, scene, scale, 0.25)
     (entry,) = store.glob(f"*{SUFFIX}")
     (listed,) = store.glob(f"*{PROGRAMS_SUFFIX}")
@@ -284,13 +285,16 @@ def test_a_session_loads_the_programs_the_last_one_of_its_key_used_in_the_backgr
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         with exported.preloading("map --seed 2"):
+            other_preloads = exported.preloads()
             other = ExportedJit(scatter)(key, scene, scale, 0.25)
         assert loaded_on == ["MainThread"] and not [e for e, _ in events if e == PRELOAD_EVENT]
         before = exported.preload_seconds()
         with exported.preloading("map --seed 1"):
+            second_preloads = exported.preloads()
             out = ExportedJit(scatter)(key, scene, scale, 0.25)
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+    assert (first_preloads, other_preloads, second_preloads, exported.preloads()) == (False, False, True, False)
     # The second session of the key loaded on the background thread only.
     assert len(loaded_on) == 2 and loaded_on[1].startswith("tactile_bb-preload")
     assert [f for e, f in events if e == PRELOAD_EVENT] == [entry.name]
@@ -313,3 +317,17 @@ def test_a_listed_entry_gone_or_damaged_is_read_as_without_the_list(store, xla_c
     assert _same(out, expected)
     assert len(entry.read_bytes()) > 100  # exported anew
     assert listed.read_text().split() == [entry.name]  # the list names what the session used
+
+
+def test_a_sessions_list_names_the_main_threads_programs_first(store):
+    # The command line's first run maps beside the main thread; the next run, whose
+    # programs are all stored, maps on the main thread alone and asks for its
+    # per-pose programs (the main thread's) first, so they are loaded first.
+    key, scene, scale = _inputs()
+    with exported.preloading("map"):
+        beside = threading.Thread(target=lambda: ExportedJit(scatter, name="beside")(key, scene, scale, 0.25))
+        beside.start()
+        beside.join()
+        ExportedJit(scatter, name="main")(key, scene, scale, 0.25)
+    (listed,) = store.glob(f"*{PROGRAMS_SUFFIX}")
+    assert [name.split("-")[0] for name in listed.read_text().split()] == ["main", "beside"]

@@ -243,3 +243,26 @@ def test_stages_split_out_the_compile_time():
     stages.close()
     assert 0 < stages.compile_seconds["first"] <= stages.seconds["first"]
     assert stages.compile_seconds["second"] == 0.0
+
+
+def test_stages_count_the_compiles_of_their_own_thread_only():
+    # The command line runs the fused map beside the per-pose one: each map's
+    # stage_compile_s must hold its own thread's compiles, not the other's.
+    import threading
+
+    import jax.monitoring
+
+    from tactile_bb.mapping.stages import COMPILE_EVENTS, Stages
+
+    stages = Stages("test", 2, progress=False)
+    try:
+        other = threading.Thread(target=lambda: jax.monitoring.record_event_duration_secs(COMPILE_EVENTS[-1], 5.0))
+        other.start()
+        other.join()
+        stages.end("other thread")
+        jax.monitoring.record_event_duration_secs(COMPILE_EVENTS[0], 0.25)
+        jax.monitoring.record_event_duration_secs(COMPILE_EVENTS[-1], 0.5)
+        stages.end("own thread")
+    finally:
+        stages.close()
+    assert stages.compile_seconds == {"other thread": 0.0, "own thread": 0.75}

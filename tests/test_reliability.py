@@ -278,3 +278,16 @@ def test_broken_datasets_are_named_not_tracebacks(tmp_path, capsys):
             load_dataset(tmp_path / folder / "radial.npz")
         status, err = _cli(capsys, "sensing-report", "--data", str(tmp_path / folder), "--out", str(tmp_path / "o"))
         assert status == 2 and len(err) == 1 and str(tmp_path / folder) in err[0], err
+
+
+def test_work_run_beside_gives_its_result_or_raises_its_error():
+    # The command line's fused map runs on a thread beside the per-pose map: its
+    # result comes back, and so does its error (a bad input is still one clear line).
+    assert cli._beside(lambda: 42)() == 42
+
+    def bad():
+        raise ValueError("FusedSettings.num_chains must be positive")
+
+    wait = cli._beside(bad)
+    with pytest.raises(ValueError, match="num_chains"):
+        wait()

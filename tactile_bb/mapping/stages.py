@@ -3,6 +3,7 @@ of them JAX spent compiling (``stage_compile_s``) and a progress bar over them."
 
 from __future__ import annotations
 
+import threading
 import time
 
 import jax
@@ -18,8 +19,8 @@ COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/j
 
 
 class Stages:
-    """Times consecutive stages; ``end`` waits for the arrays a stage produced (JAX
-    dispatches asynchronously) before it reads the clock."""
+    """Times consecutive stages of the thread that makes it; ``end`` waits for the
+    arrays a stage produced (JAX dispatches asynchronously) before it reads the clock."""
 
     def __init__(self, desc: str, total: int, progress: bool):
         from tqdm import tqdm
@@ -29,10 +30,13 @@ class Stages:
         self.seconds: dict[str, float] = {}
         self.compile_seconds: dict[str, float] = {}
         self._compiling = 0.0
+        # JAX times a compilation in the thread that asks for it: another thread's
+        # stages (a map run beside this one) are not this run's.
+        self._thread = threading.get_ident()
         jax.monitoring.register_event_duration_secs_listener(self._on_duration)
 
     def _on_duration(self, event: str, duration: float, **_) -> None:
-        if event in COMPILE_EVENTS:
+        if event in COMPILE_EVENTS and threading.get_ident() == self._thread:
             self._compiling += duration
 
     def begin(self, label: str) -> None:
