@@ -396,7 +396,8 @@ def bench_cli(quick):
     used on a background thread while it works, and beside it, in the same call, a
     second run with the list of those programs moved away (``_no_preload``): each
     with the seconds it spent compiling (``_compile``, ``stage_compile_s`` of both
-    maps)."""
+    maps). Runs with no list (the first, ``_no_preload``) run their two maps side by
+    side, so their ``_compile`` sums two threads' overlapping seconds."""
     import tempfile
 
     from tactile_bb.exported import PROGRAMS_SUFFIX

@@ -114,15 +114,18 @@ def cmd_map(args) -> int:
             return 0
     label = f"{noise.name} noise" if sensor is None else "physical sensor"
     print(f"mapping {num_poses} poses ({label}, seed {args.seed}, {args.mode} mode); the first run compiles ...", flush=True)
-    fused_map = None
+
+    def fused_map():
+        return run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True, sensor=sensor,
+                                 checkpoint=checkpoint, resume=args.resume)
+
     if args.mode != "paper" and fused is None and not preloads():
         # The two maps are independent: where their programs are to be compiled, the
         # fused one runs beside the per-pose one, so that both compile at once (XLA's
         # compiles leave the other cores idle). Each map's numbers are those it gives
         # alone. A run like the last one loads its programs in the background instead,
         # and keeps the maps one after the other.
-        fused_map = _beside(lambda: run_fused_mapping(arena, noise, args.seed, fused_settings, progress=True,
-                                                      sensor=sensor, checkpoint=checkpoint, resume=args.resume))
+        fused_map = _beside(fused_map)
     result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
     m = result.metrics
     print(f"per pose: precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
@@ -140,9 +143,7 @@ def cmd_map(args) -> int:
     from tactile_bb.plotting import fused_map_figure
 
     if fused is None:
-        fused = fused_map() if fused_map is not None else run_fused_mapping(
-            arena, noise, args.seed, fused_settings, progress=True, sensor=sensor, checkpoint=checkpoint,
-            resume=args.resume)
+        fused = fused_map()
     f = fused.metrics
     write_json(out / "map.json", {**fused.to_json(), "per_pose": result.map_tables()})
     # Programs loaded while other work ran: not in stage_compile_s, which counts the waits.

@@ -38,7 +38,9 @@ on a background thread, in the order it used them, while this session works: a
 second ``tactile-bb map`` loads the fused map's program (1.3-1.6 s on a 2-core CPU)
 while the per-pose map runs. A program is still timed as ``LOAD_EVENT``, for as
 long as the session waited on it; the background thread's own loads are timed as
-``PRELOAD_EVENT`` and summed by ``preload_seconds``.
+``PRELOAD_EVENT`` and summed by ``preload_seconds``. The list names the main
+thread's programs first (the command line's first map runs its two maps on two
+threads; the next runs them one after the other).
 """
 
 from __future__ import annotations
@@ -434,8 +436,8 @@ def preloading(key: str):
 
 
 def preloads() -> bool:
-    """Whether this session loads the programs of a previous one in the background
-    (its work is then not compiled afresh)."""
+    """Whether this session has a previous one's list of programs to load in the
+    background (those still stored then need no compile)."""
     running = _store["preloader"]
     return running is not None and bool(running.listed)
 
@@ -458,4 +460,4 @@ def exported_jit(fn: Callable | None = None, *, name: str | None = None, static_
 
 
 __all__ = ["LOAD_EVENT", "PRELOAD_EVENT", "ExportedJit", "exported_jit", "exported_store", "preload_seconds",
-           "preloading", "source_digest", "use_exported_store"]
+           "preloading", "preloads", "source_digest", "use_exported_store"]
