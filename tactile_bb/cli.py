@@ -73,6 +73,7 @@ def _noise(spec: str):
 def cmd_map(args) -> int:
     from tactile_bb.exported import preload_seconds, preloads
     from tactile_bb.files import check_output_folder, write_json
+    from tactile_bb.inference.blackboard import TABLE_REACH
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.mapping.fused import FusedSettings, checkpoint_name, run_fused_mapping
     from tactile_bb.plotting import montage
@@ -132,8 +133,9 @@ def cmd_map(args) -> int:
           f"tables found {m['tables_found']}/{len(result.arena.tables)}  phantoms {m['phantoms']} "
           f"({m['phantoms_near_walls']} near walls)  {m['runtime_s']:.1f} s")
     if m["capacity_overflow"]:
-        print(f"note: {m['capacity_overflow']} birth proposals found a pose's board full ({settings.max_tables} tables, "
-              f"{settings.max_legs} legs) and were rejected (MappingSettings sets the capacities)")
+        print(f"note: {m['capacity_overflow']} proposals found a pose's board full ({settings.max_tables} tables, "
+              f"{settings.max_legs} legs) or moved a table reaching more than {TABLE_REACH} legs, and were rejected "
+              "(MappingSettings sets the capacities)")
     if args.mode == "paper":
         write_json(out / "map.json", {"per_pose": result.map_tables()})
         write_json(out / "metrics.json", {**result.metrics, "background_load_s": preload_seconds()})
@@ -160,9 +162,10 @@ def cmd_map(args) -> int:
           f"R-hat {show(f['rhat_num_tables'])} after {f['rounds']} round(s) ({f['stopped'] or 'running'})  "
           f"{f['runtime_s']:.1f} s")
     if f["capacity_overflow"]:
-        print(f"note: {f['capacity_overflow']} birth proposals found a board full ({fused_settings.max_tables} tables, "
-              f"{fused_settings.max_legs} legs, {fused_settings.max_walls} wall pieces) and were rejected: the map is the posterior over boards of at most "
-              "that many objects (FusedSettings sets the capacities)")
+        print(f"note: {f['capacity_overflow']} proposals found a board full ({fused_settings.max_tables} tables, "
+              f"{fused_settings.max_legs} legs, {fused_settings.max_walls} wall pieces) or moved a table reaching more "
+              f"than {TABLE_REACH} legs, and were rejected: the map is the posterior over boards of at most that many "
+              "objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
 

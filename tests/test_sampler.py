@@ -350,3 +350,65 @@ def test_below_is_the_multiply_shift_draw_of_one_word():
     assert int(below(keys[0], 0, 4)) == 0 and int(below(keys[0], -3, 4)) == 0
     big = np.asarray(jax.vmap(lambda k: below(k, 100_000, 100_000))(keys[:8]))
     np.testing.assert_array_equal(big, np.asarray(jax.vmap(lambda k: jax.random.randint(k, (), 0, 100_000))(keys[:8])))
+
+
+def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_than_fit():
+    """``table_reach``'s sub-board gives a table move the full board's log-joint change
+    (re-pointed children, adopted orphans, a birth, a death); a move reaching more than
+    ``TABLE_REACH`` legs is rejected and counted as an overflow, one reaching exactly
+    that many is weighed."""
+    from tactile_bb.inference.blackboard import TABLE_REACH, evaluate_table, init_state, table_draft, table_reach
+    from tactile_bb.models import TableRow, delta_table, table_row
+    from tactile_bb.models.synthetic import random_scene
+
+    rng = np.random.default_rng(5)
+    board, shapelets = random_scene(rng, num_tables=5, num_orphans=6, max_tables=8, max_legs=32, extent=8.0)
+    num_moves, M = 64, board.max_legs
+    slots = jnp.asarray(rng.integers(0, board.max_tables, num_moves), jnp.int32)  # active and free slots
+    poses = jnp.asarray(np.c_[rng.uniform(-8, 8, (num_moves, 2)), rng.uniform(-math.pi, math.pi, num_moves)],
+                        board.table_pose.dtype)
+    active = jnp.asarray(rng.uniform(size=num_moves) < 0.8)
+    # Each leg keeps its parent, becomes an orphan or joins the moving slot.
+    choice = rng.integers(0, 3, (num_moves, M))
+    parent = jnp.asarray(np.where(choice == 0, np.asarray(board.leg_parent), np.where(choice == 1, -1, np.asarray(slots)[:, None])), jnp.int32)
+    corner = jnp.asarray(np.where(choice == 0, np.asarray(board.leg_corner), np.where(choice == 1, -1, rng.integers(0, 4, (num_moves, M)))), jnp.int32)
+
+    @jax.jit
+    def deltas(k, pose, on, parent, corner):
+        row = eqx.tree_at(lambda t: (t.pose, t.active), table_row(board, k), (pose, on))
+        links = jnp.ones(M, bool)
+        sub, sub_parent, sub_corner, _, overflow = table_reach(board, k, parent, corner, links, capacity=M)
+        full = delta_table(P, board, k, row, parent, corner)
+        return full, delta_table(P, sub, k, row, sub_parent, sub_corner), overflow, jnp.sum(sub.leg_active)
+
+    full, reached, overflow, count = jax.vmap(deltas)(slots, poses, active, parent, corner)
+    expected_count = np.sum(np.asarray(board.leg_active) & ((np.asarray(board.leg_parent) == np.asarray(slots)[:, None])
+                                                            | (np.asarray(parent) == np.asarray(slots)[:, None])), -1)
+    np.testing.assert_array_equal(np.asarray(count), expected_count)
+    assert not np.any(np.asarray(overflow)) and expected_count.min() < 4 < expected_count.max()
+    finite = np.isfinite(np.asarray(full))
+    assert finite.sum() > num_moves // 2
+    np.testing.assert_array_equal(np.isfinite(np.asarray(reached)), finite)
+    np.testing.assert_allclose(np.asarray(reached)[finite], np.asarray(full)[finite], rtol=1e-5, atol=1e-3)
+
+    # A table with TABLE_REACH and with TABLE_REACH + 1 legs, walked a little.
+    problem = Problem.around(P, shapelets)
+    config = SamplerConfig(support="full")
+
+    @jax.jit
+    def walk(num_children):
+        legs_at = jnp.arange(M) < num_children
+        crowded = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner, b.leg_active), board,
+                              (jnp.where(legs_at, 0, -1), jnp.where(legs_at, jnp.arange(M) % 4, -1), legs_at))
+        crowded = eqx.tree_at(lambda b: (b.leg_pose, b.table_active), crowded,
+                              (crowded.leg_pose.at[:, :2].set(crowded.table_pose[0, :2]), crowded.table_active.at[0].set(True)))
+        state = init_state(problem, crowded, config)
+        row = table_row(crowded, 0)
+        moved = TableRow(row.pose + jnp.array([0.01, 0.0, 0.0], row.pose.dtype), row.size, row.texture, row.active)
+        draft = table_draft(crowded, 0, moved, crowded.leg_parent, crowded.leg_corner, jnp.zeros(()), True, 5)
+        _, info = evaluate_table(jax.random.key(0), state, problem, 1.0, config, draft)
+        return info.valid, info.overflow
+
+    for num_children, fits in ((TABLE_REACH, True), (TABLE_REACH + 1, False)):
+        valid, overflow = walk(num_children)
+        assert bool(valid) == fits and bool(overflow) != fits, num_children

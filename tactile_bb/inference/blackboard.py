@@ -349,35 +349,67 @@ def evaluate_leg(key, state: ChainState, problem: Problem, beta, config: Sampler
     return verdict, MoveInfo(draft.move, accept, valid, draft.overflow)
 
 
+TABLE_REACH = 8  # leg slots a table move may reach: a table has four corners
+
+
+def table_reach(board: Board, k, parent, corner, links, capacity: int = TABLE_REACH):
+    """The legs a move of table slot ``k`` reaches (its children before or after,
+    the parents ``parent [M]`` after), gathered into a board of ``capacity`` leg slots
+    (unfilled slots inactive): ``(sub_board, parent [C], corner [C], links [C],
+    overflow)``, ``overflow`` where more legs are reached than fit.
+
+    Every factor of a table move (its corner counts, its children's priors, their
+    placement) reads only these legs, so the move costs O(C) instead of O(M) in
+    them; the slots are found with one pass over the parent columns."""
+    reached = board.leg_active & ((board.leg_parent == k) | (parent == k))
+    rank = jnp.where(reached, jnp.cumsum(reached) - 1, -1)
+    # Each row of hits has at most one slot: its index by a sum, not an argmax (a
+    # variadic reduction, which the CPU backend does not vectorise).
+    hits = rank[None, :] == jnp.arange(capacity)[:, None]  # [C, M]
+    slots = jnp.sum(jnp.where(hits, jnp.arange(board.max_legs), 0), 1)
+    count = jnp.sum(reached)
+    filled = jnp.arange(capacity) < count
+    sub = eqx.tree_at(
+        lambda b: (b.leg_pose, b.leg_width, b.leg_texture, b.leg_parent, b.leg_corner, b.leg_active), board,
+        (board.leg_pose[slots], board.leg_width[slots], board.leg_texture[slots], board.leg_parent[slots],
+         board.leg_corner[slots], filled))
+    return sub, parent[slots], corner[slots], links[slots], count > capacity
+
+
 def evaluate_table(key, state: BoardChain, problem: BoardProblem, beta, config: SamplerConfig, draft: Draft,
                    extra_delta=None):
     """A table draft's verdict; ``extra_delta(state, problem, k, new_row, parent)`` adds
     factors of a larger board (the arena's walls and classes) to the change, ``parent``
-    the legs' parents after the move."""
+    the legs' parents after the move.
+
+    A move that reaches more than ``TABLE_REACH`` legs is rejected and counted as an
+    overflow. The reached set is the same from either end of the move (the children
+    of ``k`` before or after), so the rejection is symmetric and the target is
+    unchanged; a table with more than four legs has at least one corner clash."""
     k, new_row, parent, corner = draft.slot, draft.table, draft.leg_parent, draft.leg_corner
-    valid = draft.valid & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
-    delta = delta_table(problem.params, state.board, k, new_row, parent, corner)
+    board = state.board
+    sub, sub_parent, sub_corner, sub_links, overflow = table_reach(board, k, parent, corner, state.leg_linked)
+    valid = draft.valid & ~overflow & (~new_row.active | Q.in_domain(new_row.pose, problem.domain))
+    delta = delta_table(problem.params, sub, k, new_row, sub_parent, sub_corner)
     if extra_delta is not None:
         delta = delta + extra_delta(state, problem, k, new_row, parent)
-    board = state.board
     if config.support == "linked":
         # As in `evaluate_leg`, the board after the move is selects over the columns it changes.
-        new_board = eqx.tree_at(lambda b: (b.table_active, b.leg_parent), board,
-                                (jnp.where(jnp.arange(board.max_tables) == k, new_row.active, board.table_active), parent))
+        new_sub = eqx.tree_at(lambda b: (b.table_active, b.leg_parent), sub,
+                              (jnp.where(jnp.arange(sub.max_tables) == k, new_row.active, sub.table_active), sub_parent))
         # Only legs of slot k (before or after) can change placement: `_leg_placed`
-        # over the board's columns, with the new table's corners computed once.
-        touched = board.leg_active & ((board.leg_parent == k) | (parent == k))
-        corners = rect_corners(new_row.pose, new_row.size[0], new_row.size[1])[jnp.clip(corner, 0, 3)]  # [M, 2]
-        near = ((corners[:, 0] - board.leg_pose[:, 0]) ** 2 + (corners[:, 1] - board.leg_pose[:, 1]) ** 2
+        # over the reached legs, with the new table's corners computed once.
+        corners = rect_corners(new_row.pose, new_row.size[0], new_row.size[1])[jnp.clip(sub_corner, 0, 3)]  # [C, 2]
+        near = ((corners[:, 0] - sub.leg_pose[:, 0]) ** 2 + (corners[:, 1] - sub.leg_pose[:, 1]) ** 2
                 < config.adopt_radius**2)
-        placed = jnp.where((parent == k) & new_row.active, near, state.leg_linked)
-        valid = valid & jnp.all(placed | ~touched) & _table_supported(new_board, state.leg_linked, k)
+        placed = jnp.where((sub_parent == k) & new_row.active, near, sub_links)
+        valid = valid & jnp.all(placed | ~sub.leg_active) & _table_supported(new_sub, sub_links, k)
     accept = _accept(key, draft.log_ratio_q, delta, beta, valid, config)
     verdict = Verdict(
         jnp.int32(board.max_legs), leg_row(board, 0), jnp.where(accept, k, board.max_tables), new_row,
         jnp.where(accept, parent, board.leg_parent), jnp.where(accept, corner, board.leg_corner),
         state.cause_sums, state.leg_linked, state.log_joint + jnp.where(accept, delta, 0.0))
-    return verdict, MoveInfo(draft.move, accept, valid, draft.overflow)
+    return verdict, MoveInfo(draft.move, accept, valid, draft.overflow | overflow)
 
 
 def _first_free(active):
