@@ -360,7 +360,8 @@ def table_reach(board: Board, k, parent, corner, links, capacity: int = TABLE_RE
 
     Every factor of a table move (its corner counts, its children's priors, their
     placement) reads only these legs, so the move costs O(C) instead of O(M) in
-    them; the slots are found with one pass over the parent columns."""
+    them; finding the slots costs a cumulative sum over the parent columns and
+    C x M integer compares."""
     reached = board.leg_active & ((board.leg_parent == k) | (parent == k))
     rank = jnp.where(reached, jnp.cumsum(reached) - 1, -1)
     # Each row of hits has at most one slot: its index by a sum, not an argmax (a
