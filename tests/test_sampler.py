@@ -370,8 +370,10 @@ def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_t
     active = jnp.asarray(rng.uniform(size=num_moves) < 0.8)
     # Each leg keeps its parent, becomes an orphan or joins the moving slot.
     choice = rng.integers(0, 3, (num_moves, M))
-    parent = jnp.asarray(np.where(choice == 0, np.asarray(board.leg_parent), np.where(choice == 1, -1, np.asarray(slots)[:, None])), jnp.int32)
-    corner = jnp.asarray(np.where(choice == 0, np.asarray(board.leg_corner), np.where(choice == 1, -1, rng.integers(0, 4, (num_moves, M)))), jnp.int32)
+    joined = np.broadcast_to(np.asarray(slots)[:, None], (num_moves, M))
+    parent = jnp.asarray(np.select([choice == 0, choice == 1], [np.asarray(board.leg_parent), -1], joined), jnp.int32)
+    corner = jnp.asarray(np.select([choice == 0, choice == 1], [np.asarray(board.leg_corner), -1],
+                                   rng.integers(0, 4, (num_moves, M))), jnp.int32)
 
     @jax.jit
     def deltas(k, pose, on, parent, corner):
@@ -401,7 +403,8 @@ def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_t
         crowded = eqx.tree_at(lambda b: (b.leg_parent, b.leg_corner, b.leg_active), board,
                               (jnp.where(legs_at, 0, -1), jnp.where(legs_at, jnp.arange(M) % 4, -1), legs_at))
         crowded = eqx.tree_at(lambda b: (b.leg_pose, b.table_active), crowded,
-                              (crowded.leg_pose.at[:, :2].set(crowded.table_pose[0, :2]), crowded.table_active.at[0].set(True)))
+                              (crowded.leg_pose.at[:, :2].set(crowded.table_pose[0, :2]),
+                               crowded.table_active.at[0].set(True)))
         state = init_state(problem, crowded, config)
         row = table_row(crowded, 0)
         moved = TableRow(row.pose + jnp.array([0.01, 0.0, 0.0], row.pose.dtype), row.size, row.texture, row.active)
