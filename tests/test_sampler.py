@@ -368,8 +368,9 @@ def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_t
     poses = jnp.asarray(np.c_[rng.uniform(-8, 8, (num_moves, 2)), rng.uniform(-math.pi, math.pi, num_moves)],
                         board.table_pose.dtype)
     active = jnp.asarray(rng.uniform(size=num_moves) < 0.8)
-    # Each leg keeps its parent, becomes an orphan or joins the moving slot.
-    choice = rng.integers(0, 3, (num_moves, M))
+    # Each leg keeps its parent, becomes an orphan or joins the moving slot (rarely
+    # enough that some moves reach at most TABLE_REACH legs and some more).
+    choice = rng.choice(3, (num_moves, M), p=[0.7, 0.1, 0.2])
     joined = np.broadcast_to(np.asarray(slots)[:, None], (num_moves, M))
     parent = jnp.asarray(np.select([choice == 0, choice == 1], [np.asarray(board.leg_parent), -1], joined), jnp.int32)
     corner = jnp.asarray(np.select([choice == 0, choice == 1], [np.asarray(board.leg_corner), -1],
@@ -379,18 +380,22 @@ def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_t
     def deltas(k, pose, on, parent, corner):
         row = eqx.tree_at(lambda t: (t.pose, t.active), table_row(board, k), (pose, on))
         links = jnp.ones(M, bool)
-        sub, sub_parent, sub_corner, _, overflow = table_reach(board, k, parent, corner, links, capacity=M)
+        sub, sub_parent, sub_corner, _, overflow = table_reach(board, k, parent, corner, links)
         full = delta_table(P, board, k, row, parent, corner)
         return full, delta_table(P, sub, k, row, sub_parent, sub_corner), overflow, jnp.sum(sub.leg_active)
 
     full, reached, overflow, count = jax.vmap(deltas)(slots, poses, active, parent, corner)
     expected_count = np.sum(np.asarray(board.leg_active) & ((np.asarray(board.leg_parent) == np.asarray(slots)[:, None])
                                                             | (np.asarray(parent) == np.asarray(slots)[:, None])), -1)
-    np.testing.assert_array_equal(np.asarray(count), expected_count)
-    assert not np.any(np.asarray(overflow)) and expected_count.min() < 4 < expected_count.max()
-    finite = np.isfinite(np.asarray(full))
-    assert finite.sum() > num_moves // 2
-    np.testing.assert_array_equal(np.isfinite(np.asarray(reached)), finite)
+    fits = expected_count <= TABLE_REACH
+    np.testing.assert_array_equal(np.asarray(count), np.minimum(expected_count, TABLE_REACH))
+    np.testing.assert_array_equal(np.asarray(overflow), ~fits)
+    assert fits.sum() > num_moves // 2 and (~fits).any() and expected_count.min() < 4
+    finite = np.isfinite(np.asarray(full)) & fits
+    assert finite.sum() > num_moves // 4
+    np.testing.assert_array_equal(np.isfinite(np.asarray(reached))[fits], finite[fits])
+    # The same terms summed in another order: a few float32 roundings of changes of
+    # tens of nats (equal here to the last bit, but no order is promised).
     np.testing.assert_allclose(np.asarray(reached)[finite], np.asarray(full)[finite], rtol=1e-5, atol=1e-3)
 
     # A table with TABLE_REACH and with TABLE_REACH + 1 legs, walked a little.

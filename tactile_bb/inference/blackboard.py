@@ -364,8 +364,9 @@ def table_reach(board: Board, k, parent, corner, links, capacity: int = TABLE_RE
     C x M integer compares."""
     reached = board.leg_active & ((board.leg_parent == k) | (parent == k))
     rank = jnp.where(reached, jnp.cumsum(reached) - 1, -1)
-    # Each row of hits has at most one slot: its index by a sum, not an argmax (a
-    # variadic reduction, which the CPU backend does not vectorise).
+    # Each row of hits has at most one slot: its index by a sum. Not `jnp.nonzero`
+    # (a scatter-add: the CPU table walk 1.5-2.1 ms a step at 1 024 chains against
+    # 1.0-1.4) nor an argmax (a variadic reduction the CPU backend does not vectorise).
     hits = rank[None, :] == jnp.arange(capacity)[:, None]  # [C, M]
     slots = jnp.sum(jnp.where(hits, jnp.arange(board.max_legs), 0), 1)
     count = jnp.sum(reached)
