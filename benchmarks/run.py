@@ -775,19 +775,16 @@ def write_results(new_rows, device):
         for r in dev_rows:
             lines.append(f"| {r['name']} | {r['batch']} | {r['value']:.4g} | {r['unit']} | {r['date']} |")
         by = {(r["name"], r["batch"]): r["value"] for r in dev_rows}
-        # Baseline ratios only between rows of one day's run: a later run of other rows
-        # must not hide them, nor pair them with rows of another day.
-        same_run = {}
-        for day in sorted({r["date"] for r in dev_rows}, reverse=True):
-            rows_of_day = {(r["name"], r["batch"]): r["value"] for r in dev_rows if r["date"] == day}
-            if baseline_ratios(rows_of_day):
-                same_run = rows_of_day
-                break
         ratios = []
         for n in (1, 64, 1024, 8192):
             if ("logdensity_local", n) in by and ("logdensity_full", n) in by:
                 ratios.append(f"local / full log-density at batch {n}: {by[('logdensity_local', n)] / by[('logdensity_full', n)]:.1f}x")
-        ratios += baseline_ratios(same_run)
+        # Baseline ratios only between rows of one day's run, newest day first: a later
+        # run of some rows (proposals only, say) must not hide another day's (ESS), nor
+        # pair them with rows of another day.
+        for day in sorted({r["date"] for r in dev_rows}, reverse=True):
+            rows_of_day = {(r["name"], r["batch"]): r["value"] for r in dev_rows if r["date"] == day}
+            ratios += [f"{line} ({day})" for line in baseline_ratios(rows_of_day)]
         moves = [by.get(("fused_move_cost", n)) for n in (100, 1000, 10000)]
         if all(moves):
             ratios.append(f"fused move cost at 10 000 / 100 shapelets: {moves[2] / moves[0]:.2f}x "
