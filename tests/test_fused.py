@@ -409,6 +409,13 @@ def test_leader_clusters_equal_recounting_every_round():
     assert len(got) == len(expected) > 8
     for a, b in zip(got, expected):
         np.testing.assert_array_equal(a, b)
+    # Clusters only as large as a map lists: the same clusters, cut where the first one
+    # falls short (the sizes never grow from one cluster to the next).
+    kept = _leader_clusters(points, 1.0, 0.25, block=64, keep=lambda n: n >= 40)
+    assert 0 < len(kept) < len(got) and all(len(c) >= 40 for c in kept) and len(got[len(kept)]) < 40
+    assert [len(c) for c in got] == sorted((len(c) for c in got), reverse=True)
+    for a, b in zip(kept, got):
+        np.testing.assert_array_equal(a, b)
     assert _leader_clusters(np.zeros((0, 3)), 1.0, 0.25) == []
     # A square (a chair) near the end of its quarter-turn range: its samples land on both
     # sides of it (0.74 and 0.74 - pi/2), and are one chair; two rectangles so turned are not one.

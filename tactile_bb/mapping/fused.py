@@ -239,12 +239,16 @@ def _circular_mean_pi(theta: np.ndarray, order: int = 2) -> float:
     return float(wrap_angle(np.angle(np.mean(np.exp(1j * order * theta))) / order, 2 * math.pi / order))
 
 
+# The least existence of a table or post the map lists (fewer draws are noise).
+MIN_EXISTENCE = 0.05
+
+
 def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]:
     """Tables of the posterior samples after burn-in, clustered across samples: each
     cluster's existence probability (the fraction of draws holding a table in it),
-    mean pose, covariance and legs. Returns the map (clusters of existence >= 0.05,
-    most probable first) and diagnostics (R-hat of the table count over ladders,
-    swap and move rates, overflow)."""
+    mean pose, covariance and legs. Returns the map (clusters of existence >=
+    ``MIN_EXISTENCE``, most probable first) and diagnostics (R-hat of the table count
+    over ladders, swap and move rates, overflow)."""
     samples = jax.tree.map(np.asarray, run.samples)
     records = samples.table_active.shape[0]
     start = int(settings.burn_in * records)
@@ -257,7 +261,11 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
     draw_of = rows[:, 0] * active.shape[1] + rows[:, 1]
     tables = []
-    for members in _leader_clusters(points, settings.match_distance, settings.match_angle, square=square):
+    listed = lambda n: n / draws >= MIN_EXISTENCE  # noqa: E731
+    for members in _leader_clusters(points, settings.match_distance, settings.match_angle, square=square, keep=listed):
+        existence = len(np.unique(draw_of[members])) / draws
+        if existence < MIN_EXISTENCE:
+            continue
         order = 4 if square[members].mean() > 0.5 else 2  # a square's headings repeat every quarter turn
         theta0 = _circular_mean_pi(points[members, 2], order)
         unwrapped = np.column_stack([points[members, :2],
@@ -266,12 +274,12 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         # by a half (a quarter, for a square) turn: their corners are relabelled with it.
         turns = np.round((unwrapped[:, 2] - points[members, 2]) / (math.pi / 2)).astype(np.int64)
         cov = np.cov(unwrapped.T) if len(members) > 1 else np.zeros((3, 3))
-        tables.append({"existence": len(np.unique(draw_of[members])) / draws,
+        tables.append({"existence": existence,
                        "pose": [float(v) for v in unwrapped.mean(0)],
                        "covariance": np.asarray(cov, float).tolist(),
                        **_cluster_size(sizes[members], settings),
                        "legs": _cluster_legs(samples, rows[members], turns), "samples": int(len(members))})
-    tables = sorted((t for t in tables if t["existence"] >= 0.05), key=lambda t: -t["existence"])
+    tables = sorted(tables, key=lambda t: -t["existence"])
     counts = cold_table_counts(run)
     diagnostics = {
         "rhat_num_tables": count_rhat(counts, settings.burn_in),
@@ -307,9 +315,9 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
     """Lone legs (no active parent) of the posterior samples after burn-in, clustered
     across samples (centres within ``match_distance``): each cluster's existence (the
     fraction of draws holding one), mean pose and sample count, most probable first;
-    clusters of existence >= 0.05. A lone leg whose centre lies within a leg width of
-    a table's leg in the same draw is that leg counted twice (the model's soft
-    overlap penalty lets a well-felt leg carry a copy), not a post. With the arena
+    clusters of existence >= ``MIN_EXISTENCE``. A lone leg whose centre lies within a
+    leg width of a table's leg in the same draw is that leg counted twice (the model's
+    soft overlap penalty lets a well-felt leg carry a copy), not a post. With the arena
     ``model`` a cluster that continues a mapped wall (its centre within two leg widths
     behind the line of one of the map's pieces, and within half a piece and a leg
     width of it along the line) explains that wall's reports: it is wall, not a post."""
@@ -322,28 +330,44 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
     draws = lone.shape[0] * lone.shape[1]
     rows = np.argwhere(lone)
     held_legs = samples.leg_active & held
+    # Each draw's held legs, packed into H <= M slots: a lone leg is compared with those
+    # only (on the paper arena's default map at most 41 of the 80 slots).
+    per_draw = held_legs.sum(-1)  # [N, C]
+    n, c, m = np.nonzero(held_legs)
+    slot = np.arange(len(n)) - np.repeat(np.cumsum(per_draw).reshape(-1) - per_draw.reshape(-1), per_draw.reshape(-1))
+    most = int(per_draw.max()) if per_draw.size else 0
+    held_xy = np.zeros(per_draw.shape + (most, 2), samples.leg_pose.dtype)  # [N, C, H, 2]
+    held_width = np.zeros(per_draw.shape + (most,), samples.leg_width.dtype)
+    held_slot = np.zeros(per_draw.shape + (most,), bool)
+    held_xy[n, c, slot] = samples.leg_pose[n, c, m, :2]
+    held_width[n, c, slot] = samples.leg_width[n, c, m]
+    held_slot[n, c, slot] = True
 
     def copies(r):  # [L] whether lone leg r[l] lies on a held leg of its draw
-        others = samples.leg_pose[r[:, 0], r[:, 1], :, :2]  # [L, M, 2]
-        reach = 0.5 * (samples.leg_width[r[:, 0], r[:, 1], r[:, 2]][:, None] + samples.leg_width[r[:, 0], r[:, 1]])
-        distance = np.linalg.norm(others - samples.leg_pose[r[:, 0], r[:, 1], r[:, 2], None, :2], axis=-1)
-        return np.any((distance < reach) & held_legs[r[:, 0], r[:, 1]], -1)
+        d = held_xy[r[:, 0], r[:, 1]] - samples.leg_pose[r[:, 0], r[:, 1], r[:, 2], None, :2]  # [L, H, 2]
+        reach = 0.5 * (samples.leg_width[r[:, 0], r[:, 1], r[:, 2]][:, None] + held_width[r[:, 0], r[:, 1]])
+        distance = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # as np.linalg.norm sums two squares
+        return np.any((distance < reach) & held_slot[r[:, 0], r[:, 1]], -1)
 
     copy = np.concatenate([copies(rows[i:i + 4096]) for i in range(0, len(rows), 4096)] or [np.zeros(0, bool)])
     rows = rows[~copy]
     points = samples.leg_pose[rows[:, 0], rows[:, 1], rows[:, 2]]
     draw_of = rows[:, 0] * lone.shape[1] + rows[:, 1]
     posts = []
-    for members in _leader_clusters(points, settings.match_distance, math.pi):  # a leg's heading: any
+    listed = lambda n: n / max(draws, 1) >= MIN_EXISTENCE  # noqa: E731
+    for members in _leader_clusters(points, settings.match_distance, math.pi, keep=listed):  # a leg's heading: any
+        existence = len(np.unique(draw_of[members])) / max(draws, 1)
+        if existence < MIN_EXISTENCE:
+            continue
         heading = wrap_angle(np.angle(np.mean(np.exp(4j * points[members, 2]))) / 4, math.pi / 2)
-        posts.append({"existence": len(np.unique(draw_of[members])) / max(draws, 1),
+        posts.append({"existence": existence,
                       "pose": [float(points[members, 0].mean()), float(points[members, 1].mean()), float(heading)],
                       "samples": int(len(members))})
     if model is not None and model.walls:
         pieces = _best_walls(run)
         width = float(np.max(samples.leg_width)) if samples.leg_width.size else 0.0
         posts = [p for p in posts if not _continues_a_wall(np.asarray(p["pose"][:2]), pieces, model, width)]
-    return sorted((p for p in posts if p["existence"] >= 0.05), key=lambda p: -p["existence"])
+    return sorted(posts, key=lambda p: -p["existence"])
 
 
 def _continues_a_wall(point: np.ndarray, pieces: np.ndarray, model: ArenaModel, width: float) -> bool:
@@ -370,20 +394,25 @@ def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
 
 
 def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512,
-                     square: np.ndarray | None = None) -> list[np.ndarray]:
+                     square: np.ndarray | None = None, keep=None) -> list[np.ndarray]:
     """Greedy clusters of table poses ``points [n, 3]``: the remaining pose with the
     most remaining neighbours (centre within ``max_distance``, heading within
     ``max_angle`` modulo a half turn, or a quarter turn between two squares where
     ``square [n]`` says so) leads a cluster of all of them, until none is
-    left. Neighbour counts are computed once, in blocks of poses sorted by x (a block
-    meets only the poses in its x range), and lowered as clusters are removed: at most
+    left. Neighbour counts are computed once, in blocks of poses within one strip of x
+    (``max_distance`` wide), sorted by y (a block meets only the poses of its bounding
+    box grown by ``max_distance``), and lowered as clusters are removed: at most
     O(u^2) time and O(block u) memory for u distinct poses, where recounting every
     round cost O(k n^2) for k clusters and an n x n matrix.
 
     A chain that kept a table from one record to the next repeats its pose exactly (on
     the paper arena's default run, 6 325 sampled tables held 1 206 distinct poses):
     the copies have the same neighbours, so the counting runs over distinct poses, each
-    weighted by its copies, and gives the clusters of counting every copy."""
+    weighted by its copies, and gives the clusters of counting every copy.
+
+    With ``keep`` (a test of a cluster's size, copies counted) the clustering stops at
+    the first leader whose cluster fails it: the leaders' counts never grow, so every
+    later cluster would fail too (a map lists none of them)."""
     square = np.zeros(len(points), bool) if square is None else np.asarray(square, bool)
     if len(points) == 0:
         return []
@@ -398,20 +427,39 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     c4, s4 = np.cos(4 * points[:, 2]), np.sin(4 * points[:, 2])
     cos_max4 = math.cos(4 * max_angle) if max_angle <= math.pi / 4 else -np.inf
 
+    squares = bool(square.any())
+
     def close(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [len(a), len(b)]
         d = xy[a, None] - xy[None, b]
         near = d[..., 0] ** 2 + d[..., 1] ** 2 < max_distance ** 2
+        # The heading tests are left out where they pass whatever the headings (a leg's
+        # heading: any) and where no pose is a square's.
+        if cos_max == -np.inf:
+            return near
         half_turn = c2[a, None] * c2[None, b] + s2[a, None] * s2[None, b] > cos_max
+        if not squares:
+            return near & half_turn
         quarter_turn = c4[a, None] * c4[None, b] + s4[a, None] * s4[None, b] > cos_max4
         return near & np.where(square[a, None] & square[None, b], quarter_turn, half_turn)
 
+    strip = max_distance if max_distance > 0 else 1.0
+
     def count(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:  # neighbours of cols among rows' copies
         out = np.zeros(len(cols), np.int64)
-        rows = rows[np.argsort(xy[rows, 0], kind="stable")]
-        for i in range(0, len(rows), block):
-            x = xy[rows[i:i + block], 0]
-            reach = np.flatnonzero((xy[cols, 0] > x[0] - max_distance) & (xy[cols, 0] < x[-1] + max_distance))
-            out[reach] += copies[rows[i:i + block]] @ close(rows[i:i + block], cols[reach])
+        if len(rows) == 0 or len(cols) == 0:
+            return out
+        # The legs along a wall share an x range but not a y range.
+        column = np.floor(xy[rows, 0] / strip)
+        rows = rows[np.lexsort((xy[rows, 1], column))]
+        column = np.floor(xy[rows, 0] / strip)
+        edges = np.flatnonzero(np.r_[True, column[1:] != column[:-1], True])
+        for begin, end in zip(edges[:-1], edges[1:]):
+            for i in range(begin, end, block):
+                chunk = rows[i:min(i + block, end)]
+                x, y = xy[chunk, 0], xy[chunk, 1]
+                reach = np.flatnonzero((xy[cols, 0] > x.min() - max_distance) & (xy[cols, 0] < x.max() + max_distance)
+                                       & (xy[cols, 1] > y[0] - max_distance) & (xy[cols, 1] < y[-1] + max_distance))
+                out[reach] += copies[chunk] @ close(chunk, cols[reach])
         return out
 
     everyone = np.arange(len(points))
@@ -420,8 +468,11 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
     clusters = []
     while remaining.any():
         idx = np.flatnonzero(remaining)
+        most = counts[idx].max()
+        if keep is not None and not keep(most):
+            break
         # The first pose of equals, in the order the poses were given.
-        tied = idx[counts[idx] == counts[idx].max()]
+        tied = idx[counts[idx] == most]
         leader = tied[np.argmin(first[tied])]
         members = idx[close(np.array([leader]), idx)[0]]
         remaining[members] = False
