@@ -12,7 +12,7 @@ from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
 from tactile_bb.mapping.fused import (FusedSettings, _leader_clusters, fused_config, run_fused_mapping, score_fused,
-                                      stop_reason, summarise)
+                                      stop_reason, summarise, summarise_posts)
 from tactile_bb.mapping.scoring import heading_error
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
@@ -366,6 +366,15 @@ def test_summary_clusters_tables_across_samples(scene_runs):
             if (n, c) in ((4, 0), (5, 1), (6, 0)):
                 table_pose[n, c, 2] = [20.0, 20.0, 0.0]
                 table_active[n, c, 2] = True
+                leg_pose[n, c, 1] = [22.0, 21.0, 0.0]  # table B's leg, at corner 0
+                leg_parent[n, c, 1], leg_corner[n, c, 1], leg_active[n, c, 1] = 2, 0, True
+    # Lone legs: on table A's leg in two draws (copies of it, not posts); at table B's
+    # leg in a draw that holds B (a copy) and in two that do not (a post there); and
+    # alone in three draws (a post).
+    for n, c, x, y in ((4, 0, 12.05, 7.0), (7, 1, 12.0, 6.95), (4, 0, 22.0, 21.05), (7, 0, 22.0, 21.0),
+                       (7, 1, 22.05, 21.0), (4, 1, 25.0, 25.0), (5, 0, 25.0, 25.0), (6, 1, 25.1, 25.0)):
+        slot = 3 if leg_active[n, c, 2] else 2
+        leg_pose[n, c, slot], leg_active[n, c, slot] = [x, y, 0.0], True
     table_size = np.broadcast_to(np.asarray(PARAMS.table_size), (N, C, K, 3))
     samples = F.FusedSamples(*map(jnp.asarray, (table_pose, table_active, table_size, leg_pose,
                                                 np.full(leg_active.shape, float(PARAMS.leg_width)), leg_parent,
@@ -384,7 +393,13 @@ def test_summary_clusters_tables_across_samples(scene_runs):
     np.testing.assert_allclose(cov[0, 0], np.var(np.repeat(wobble, 4), ddof=1), rtol=1e-6)
     np.testing.assert_allclose(cov[2, 2], cov[0, 0], rtol=1e-6)  # headings unwrapped across the copies
     assert a["legs"] == [{"corner": 1, "existence": 1.0, "pose": [12.0, 7.0, pytest.approx(0.3)]}]
-    assert tables[1]["legs"] == [] and tables[1]["samples"] == 3
+    assert tables[1]["legs"] == [{"corner": 0, "existence": 1.0, "pose": [22.0, 21.0, 0.0]}]
+    assert tables[1]["samples"] == 3
+    # A lone leg within a leg width of a held leg of its own draw is that leg twice.
+    posts = summarise_posts(run, FusedSettings(burn_in=0.5))
+    assert [(p["existence"], p["samples"]) for p in posts] == [(3 / 8, 3), (2 / 8, 2)]
+    np.testing.assert_allclose(posts[0]["pose"][:2], [(25.0 + 25.0 + 25.1) / 3, 25.0], atol=1e-6)
+    np.testing.assert_allclose(posts[1]["pose"][:2], [22.025, 21.0], atol=1e-6)
 
 
 def test_leader_clusters_equal_recounting_every_round():
