@@ -578,9 +578,9 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     tables, diagnostics = summarise(run, settings)
     diagnostics["grid_overflow"] = grid_overflow
     walls = _wall_segments(run, model)
+    posts = summarise_posts(run, settings, model)
     stages.end("summary")
-    result = FusedResult(arena, noise, seed, poses, xy, theta, obj, tables, walls, diagnostics, settings,
-                         posts=summarise_posts(run, settings, model))
+    result = FusedResult(arena, noise, seed, poses, xy, theta, obj, tables, walls, diagnostics, settings, posts=posts)
     result.runtime_s = stages.elapsed()
     stages.begin("scoring")
     result.metrics = score_fused(result)
