@@ -261,11 +261,8 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
     draw_of = rows[:, 0] * active.shape[1] + rows[:, 1]
     tables = []
-    listed = lambda n: n / draws >= MIN_EXISTENCE  # noqa: E731
-    for members in _leader_clusters(points, settings.match_distance, settings.match_angle, square=square, keep=listed):
-        existence = len(np.unique(draw_of[members])) / draws
-        if existence < MIN_EXISTENCE:
-            continue
+    for members, existence in _listed_clusters(points, draw_of, draws, settings.match_distance, settings.match_angle,
+                                               square):
         order = 4 if square[members].mean() > 0.5 else 2  # a square's headings repeat every quarter turn
         theta0 = _circular_mean_pi(points[members, 2], order)
         unwrapped = np.column_stack([points[members, :2],
@@ -354,11 +351,7 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
     points = samples.leg_pose[rows[:, 0], rows[:, 1], rows[:, 2]]
     draw_of = rows[:, 0] * lone.shape[1] + rows[:, 1]
     posts = []
-    listed = lambda n: n / max(draws, 1) >= MIN_EXISTENCE  # noqa: E731
-    for members in _leader_clusters(points, settings.match_distance, math.pi, keep=listed):  # a leg's heading: any
-        existence = len(np.unique(draw_of[members])) / max(draws, 1)
-        if existence < MIN_EXISTENCE:
-            continue
+    for members, existence in _listed_clusters(points, draw_of, draws, settings.match_distance, math.pi):  # any heading
         heading = wrap_angle(np.angle(np.mean(np.exp(4j * points[members, 2]))) / 4, math.pi / 2)
         posts.append({"existence": existence,
                       "pose": [float(points[members, 0].mean()), float(points[members, 1].mean()), float(heading)],
@@ -391,6 +384,20 @@ def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
         out["class"] = names[int(np.argmax(probability))]
         out["class_probability"] = {n: float(q) for n, q in zip(names, probability)}
     return out
+
+
+def _listed_clusters(points: np.ndarray, draw_of: np.ndarray, draws: int, max_distance: float, max_angle: float,
+                     square: np.ndarray | None = None):
+    """``(members, existence)`` of each ``_leader_clusters`` cluster of ``points [n, 3]``
+    that the map lists: held in at least ``MIN_EXISTENCE`` of the ``draws`` (point
+    ``i`` drawn in ``draw_of[i]``). A cluster is no more probable than its size
+    allows, so the clustering stops at the first one too small."""
+    share = lambda n: n / max(draws, 1)  # noqa: E731
+    for members in _leader_clusters(points, max_distance, max_angle, square=square,
+                                    keep=lambda n: share(n) >= MIN_EXISTENCE):
+        existence = share(len(np.unique(draw_of[members])))
+        if existence >= MIN_EXISTENCE:
+            yield members, existence
 
 
 def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, block: int = 512,
@@ -450,8 +457,8 @@ def _leader_clusters(points: np.ndarray, max_distance: float, max_angle: float, 
             return out
         # The legs along a wall share an x range but not a y range.
         column = np.floor(xy[rows, 0] / strip)
-        rows = rows[np.lexsort((xy[rows, 1], column))]
-        column = np.floor(xy[rows, 0] / strip)
+        order = np.lexsort((xy[rows, 1], column))
+        rows, column = rows[order], column[order]
         edges = np.flatnonzero(np.r_[True, column[1:] != column[:-1], True])
         for begin, end in zip(edges[:-1], edges[1:]):
             for i in range(begin, end, block):
