@@ -292,8 +292,8 @@ else:
     import dataclasses
     from tactile_bb.mapping.fused import FusedSettings as Settings, run_fused_mapping as run
 settings = Settings.fast() if sys.argv[2] == "quick" else Settings()
-if sys.argv[1] == "fused":  # one round: the default's later rounds reuse its programs
-    settings = dataclasses.replace(settings, max_rounds=1)
+if sys.argv[1] == "fused":  # one round of the device's defaults: later rounds reuse its programs
+    settings = dataclasses.replace(settings if sys.argv[2] == "quick" else Settings.for_device(), max_rounds=1)
 times = []
 for seed in (0, 1):
     start = time.perf_counter()
@@ -451,14 +451,15 @@ def bench_compile(quick):
 
 
 def bench_fused_map(quick):
-    """The fused map of the paper arena, 400 poses: the default run (seed 1, after a
-    first that compiled), then one round's second run and a first run's compilation
+    """The fused map of the paper arena, 400 poses: the device's default run
+    (``FusedSettings.for_device``; seed 1, after a first that compiled), on an
+    accelerator the CPU's defaults beside it, then one round's second run and a first run's compilation
     with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs). Rows
     are yielded as they are measured, so a run cut short keeps the first ones."""
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.sim.arena import paper_arena
 
-    settings = FusedSettings.fast() if quick else FusedSettings()
+    settings = FusedSettings.fast() if quick else FusedSettings.for_device()
     run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(settings, max_rounds=1))
     start = time.perf_counter()
     result = run_fused_mapping(paper_arena(), "realistic", 1, settings)
@@ -466,16 +467,15 @@ def bench_fused_map(quick):
     yield from [("map_fused_400_poses", 400, default, "s"),
                 ("map_fused_400_poses_rounds", 400, result.diagnostics["rounds"], "rounds"),
                 ("map_fused_400_poses_f1", 400, result.metrics["f1"], "F1")]
-    if jax.devices()[0].platform != "cpu":
-        # An accelerator waits on each step's latency, not its work: 8x the ladders for
-        # a fifth of the steps per round (a candidate default there; its F1 beside it).
-        wide = dataclasses.replace(settings, num_chains=8 * settings.num_chains, num_samples=50, thin=30)
-        run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(wide, max_rounds=1))
+    if not quick and settings != FusedSettings():
+        # An accelerator's defaults beside the CPU's, on the same card.
+        cpu = FusedSettings()
+        run_fused_mapping(paper_arena(), "realistic", 0, dataclasses.replace(cpu, max_rounds=1))
         start = time.perf_counter()
-        result = run_fused_mapping(paper_arena(), "realistic", 1, wide)
-        yield from [("map_fused_400_poses_wide", 400, time.perf_counter() - start, "s"),
-                    ("map_fused_400_poses_wide_rounds", 400, result.diagnostics["rounds"], "rounds"),
-                    ("map_fused_400_poses_wide_f1", 400, result.metrics["f1"], "F1")]
+        result = run_fused_mapping(paper_arena(), "realistic", 1, cpu)
+        yield from [("map_fused_400_poses_cpu_settings", 400, time.perf_counter() - start, "s"),
+                    ("map_fused_400_poses_cpu_settings_rounds", 400, result.diagnostics["rounds"], "rounds"),
+                    ("map_fused_400_poses_cpu_settings_f1", 400, result.metrics["f1"], "F1")]
     for name, batch, value, unit in compile_rows("map_fused_400_poses", "fused", quick):
         yield (name.replace("map_fused_400_poses", "map_fused_400_poses_one_round") if name == "map_fused_400_poses"
                else name, batch, value, unit)

@@ -99,7 +99,8 @@ def cmd_map(args) -> int:
         sensor = calibrate(args.seed, PhysicalSensorSettings.fast() if args.fast else PhysicalSensorSettings())
         print(f"radial se {sensor.radial_se_mm:.2f} mm, orientation se {sensor.orientation_se_deg:.1f} deg: "
               f"sigma_r {sensor.sigma_r:.3f} dm, sigma_theta {sensor.sigma_theta:.3f} rad", flush=True)
-    fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings(table_sizes=sizes)
+    # The device's defaults: wider ladders on an accelerator, where chains run side by side.
+    fused_settings = FusedSettings.fast(table_sizes=sizes) if args.fast else FusedSettings.for_device(table_sizes=sizes)
     fused = None
     checkpoint = out / "checkpoint"
     if args.resume and (checkpoint / f"{checkpoint_name(share)}.json").exists():

@@ -1,6 +1,7 @@
 """The fused map: local deltas against the full arena log-joint, hand-made scenes
 (walls, free space), the map's summary and scores, and (slow) whole arenas."""
 
+import dataclasses
 import math
 
 import jax
@@ -11,8 +12,8 @@ import pytest
 from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
-from tactile_bb.mapping.fused import (FusedSettings, _leader_clusters, fused_config, run_fused_mapping, score_fused,
-                                      stop_reason, summarise, summarise_posts)
+from tactile_bb.mapping.fused import (ACCELERATOR_RUNGS, FusedSettings, _leader_clusters, fused_config,
+                                      run_fused_mapping, score_fused, stop_reason, summarise, summarise_posts)
 from tactile_bb.mapping.scoring import heading_error
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
@@ -443,6 +444,17 @@ def test_leader_clusters_equal_recounting_every_round():
 
 def wrap(angle):
     return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_settings_follow_the_device():
+    # A CPU keeps the defaults; an accelerator has more rungs from 1 to the same
+    # beta_min, and a field that is given wins.
+    assert FusedSettings.for_device("cpu", table_sizes=None) == FusedSettings(table_sizes=None)
+    gpu = FusedSettings.for_device("gpu", table_sizes=None)
+    assert gpu.num_rungs == ACCELERATOR_RUNGS > FusedSettings().num_rungs
+    assert dataclasses.replace(gpu, num_rungs=FusedSettings().num_rungs) == FusedSettings(table_sizes=None)
+    assert FusedSettings.for_device("gpu", num_rungs=8).num_rungs == 8
+    assert FusedSettings.for_device() == FusedSettings.for_device(jax.default_backend())
 
 
 def test_run_fused_checks_its_arguments(scene_runs):

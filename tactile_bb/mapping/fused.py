@@ -48,6 +48,11 @@ from tactile_bb.sim.arena import Arena, pose_grid
 from tactile_bb.sim.contacts import NoiseModel, Robot, noise_preset
 
 
+# Rungs per ladder on an accelerator (``FusedSettings.for_device``): with 4 the paper arena's
+# neighbouring rungs swapped at 0.2-0.9 %, with 16 at 17-43 %.
+ACCELERATOR_RUNGS = 16
+
+
 @dataclass(frozen=True)
 class FusedSettings:
     """Settings of a fused-map run (lengths in dm).
@@ -123,6 +128,22 @@ class FusedSettings:
     def fast(cls, **kw) -> "FusedSettings":
         """A cheap setting for tests and notebooks."""
         return cls(**{"num_chains": 2, "num_rungs": 2, "num_samples": 120, "thin": 40, "max_rounds": 1, **kw})
+
+    @classmethod
+    def for_device(cls, platform: str | None = None, **kw) -> "FusedSettings":
+        """The defaults for the device that runs the map: ``platform`` ("cpu", "gpu",
+        "tpu"; JAX's default backend where None), any field overridden by ``kw``.
+
+        On a CPU every chain costs its own time: ``FusedSettings()``. On an accelerator
+        a step's chains run side by side, and the step waits on its chain of small
+        kernels, not on their work: there each ladder has ``ACCELERATOR_RUNGS`` rungs
+        (the same 1 to ``beta_min``), whose neighbours swap at rates of 0.17-0.43
+        instead of 0.002-0.009 on the paper arena, and the map needs fewer rounds (``benchmarks/NOTES.md``, "Rungs that swap").
+        """
+        platform = jax.default_backend() if platform is None else platform
+        if platform == "cpu":
+            return cls(**kw)
+        return cls(**{"num_rungs": ACCELERATOR_RUNGS, **kw})
 
     def model(self, params: ModelParams) -> ArenaModel:
         """The arena model; its factors reach as far as the likelihood's spread needs
