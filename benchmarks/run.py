@@ -453,8 +453,8 @@ def bench_compile(quick):
 def bench_fused_map(quick):
     """The fused map of the paper arena, 400 poses: the device's default run
     (``FusedSettings.for_device``; seed 1, after a first that compiled), on an
-    accelerator the CPU's defaults beside it, then one round's second run and a first run's compilation
-    with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs). Rows
+    accelerator the CPU's defaults beside it, then one round's second run and a first
+    run's compilation with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs). Rows
     are yielded as they are measured, so a run cut short keeps the first ones."""
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.sim.arena import paper_arena

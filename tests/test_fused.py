@@ -454,7 +454,9 @@ def test_settings_follow_the_device():
     assert gpu.num_rungs == ACCELERATOR_RUNGS > FusedSettings().num_rungs
     assert dataclasses.replace(gpu, num_rungs=FusedSettings().num_rungs) == FusedSettings(table_sizes=None)
     assert FusedSettings.for_device("gpu", num_rungs=8).num_rungs == 8
-    assert FusedSettings.for_device() == FusedSettings.for_device(jax.default_backend())
+    assert FusedSettings.for_device() == FusedSettings.for_device("cpu" if jax.default_backend() == "cpu" else "gpu")
+    with pytest.raises(ValueError, match="platform must be 'cpu', 'gpu' or 'tpu', got 'cuda'"):
+        FusedSettings.for_device("cuda")
 
 
 def test_run_fused_checks_its_arguments(scene_runs):

@@ -131,16 +131,19 @@ class FusedSettings:
 
     @classmethod
     def for_device(cls, platform: str | None = None, **kw) -> "FusedSettings":
-        """The defaults for the device that runs the map: ``platform`` ("cpu", "gpu",
-        "tpu"; JAX's default backend where None), any field overridden by ``kw``.
+        """The defaults for the device that runs the map: ``platform`` ("cpu", "gpu" or
+        "tpu"; where None, JAX's default backend), any field overridden by ``kw``.
 
         On a CPU every chain costs its own time: ``FusedSettings()``. On an accelerator
         a step's chains run side by side, and the step waits on its chain of small
         kernels, not on their work: there each ladder has ``ACCELERATOR_RUNGS`` rungs
         (the same 1 to ``beta_min``), whose neighbours swap at rates of 0.17-0.43
-        instead of 0.002-0.009 on the paper arena, and the map needs fewer rounds (``benchmarks/NOTES.md``, "Rungs that swap").
-        """
-        platform = jax.default_backend() if platform is None else platform
+        instead of 0.002-0.009 on the paper arena, and the map needs fewer rounds
+        (``benchmarks/NOTES.md``, "Rungs that swap")."""
+        if platform is None:  # any backend but the CPU's is an accelerator (a plugin's name may be its own)
+            platform = "cpu" if jax.default_backend() == "cpu" else "gpu"
+        if platform not in ("cpu", "gpu", "tpu"):
+            raise ValueError(f"platform must be 'cpu', 'gpu' or 'tpu', got {platform!r}")
         if platform == "cpu":
             return cls(**kw)
         return cls(**{"num_rungs": ACCELERATOR_RUNGS, **kw})
