@@ -286,14 +286,14 @@ use_quick_cpu_compilation()
 use_cpu_cores(warn=False)
 use_compilation_cache()
 from tactile_bb.sim.arena import paper_arena
+quick = sys.argv[2] == "quick"
 if sys.argv[1] == "paper":
-    from tactile_bb.mapping import MappingSettings as Settings, run_mapping as run
-else:
+    from tactile_bb.mapping import MappingSettings, run_mapping as run
+    settings = MappingSettings.fast() if quick else MappingSettings()
+else:  # one round of the device's defaults: later rounds reuse its programs
     import dataclasses
-    from tactile_bb.mapping.fused import FusedSettings as Settings, run_fused_mapping as run
-settings = Settings.fast() if sys.argv[2] == "quick" else Settings()
-if sys.argv[1] == "fused":  # one round of the device's defaults: later rounds reuse its programs
-    settings = dataclasses.replace(settings if sys.argv[2] == "quick" else Settings.for_device(), max_rounds=1)
+    from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping as run
+    settings = dataclasses.replace(FusedSettings.fast() if quick else FusedSettings.for_device(), max_rounds=1)
 times = []
 for seed in (0, 1):
     start = time.perf_counter()
@@ -454,8 +454,9 @@ def bench_fused_map(quick):
     """The fused map of the paper arena, 400 poses: the device's default run
     (``FusedSettings.for_device``; seed 1, after a first that compiled), on an
     accelerator the CPU's defaults beside it, then one round's second run and a first
-    run's compilation with a cold and a warm cache (fresh processes, as ``tactile-bb map`` runs). Rows
-    are yielded as they are measured, so a run cut short keeps the first ones."""
+    run's compilation with a cold and a warm cache (fresh processes, as ``tactile-bb
+    map`` runs). Rows are yielded as they are measured, so a run cut short keeps the
+    first ones."""
     from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
     from tactile_bb.sim.arena import paper_arena
 

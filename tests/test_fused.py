@@ -454,7 +454,7 @@ def test_settings_follow_the_device():
     assert gpu.num_rungs == ACCELERATOR_RUNGS > FusedSettings().num_rungs
     assert dataclasses.replace(gpu, num_rungs=FusedSettings().num_rungs) == FusedSettings(table_sizes=None)
     assert FusedSettings.for_device("gpu", num_rungs=8).num_rungs == 8
-    assert FusedSettings.for_device() == FusedSettings.for_device("cpu" if jax.default_backend() == "cpu" else "gpu")
+    assert (FusedSettings.for_device() == FusedSettings()) == (jax.default_backend() == "cpu")  # None: this backend
     with pytest.raises(ValueError, match="platform must be 'cpu', 'gpu' or 'tpu', got 'cuda'"):
         FusedSettings.for_device("cuda")
 
