@@ -12,15 +12,24 @@ import dataclasses
 import datetime
 import json
 import math
+import os
 import platform
 import sys
 import time
 from importlib import metadata
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# The runner times fresh processes (first maps, the command line) beside its own rows.
+# On a GPU its own process must not hold the card's memory while they run (JAX would
+# preallocate three quarters of it, and theirs could not instantiate their programs):
+# it allocates as it goes, and the fresh processes preallocate, as the command line does.
+_PREALLOCATE = "XLA_PYTHON_CLIENT_PREALLOCATE"
+_OWN_PREALLOCATE = _PREALLOCATE not in os.environ
+os.environ.setdefault(_PREALLOCATE, "false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -52,7 +61,6 @@ def device_name() -> str:
                     break
         except OSError:
             pass
-        import os
         return f"CPU {cpu} ({os.cpu_count()} cores)"
     return f"{dev.platform.upper()} {dev.device_kind}"
 
@@ -125,7 +133,6 @@ def sampler_rate(problem, board, num_chains, steps, config, repeats):
 def baseline_rows(problem, board, config, quick):
     """The fair CPU baselines on the benchmark's scene: the NumPy sampler on one chain,
     and its Numba build with one chain per core (if Numba is installed)."""
-    import os
 
     from tactile_bb.inference.reference import numba
 
@@ -182,7 +189,6 @@ def bench_mixing(quick, chains=None):
     its board): the JAX sampler at each chain count, the baselines on one chain
     (NumPy) and one chain per core (Numba). ESS is ArviZ's bulk ESS over chains. Rows
     are yielded as they are measured, so a run cut short keeps the first ones."""
-    import os
 
     from tactile_bb.inference.reference import numba
 
@@ -307,11 +313,10 @@ def fresh_process_env(cache_dir, exported: bool = True) -> dict[str, str]:
     """This process's environment for a fresh process whose cache folder is
     ``cache_dir`` (as ``TACTILE_BB_CACHE_DIR`` gives the command line); without
     ``exported`` the exported-program store is off."""
-    import os
-
     from tactile_bb.compilation import ENV_DIR, ENV_EXPORTED
 
-    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED)}
+    dropped = ("JAX_COMPILATION_CACHE_DIR", ENV_EXPORTED) + ((_PREALLOCATE,) if _OWN_PREALLOCATE else ())
+    env = {k: v for k, v in os.environ.items() if k not in dropped}
     env[ENV_DIR] = str(cache_dir)
     if not exported:
         env[ENV_EXPORTED] = "off"
@@ -668,7 +673,6 @@ def physics_inputs(batch, steps):
 
 def bench_physics(quick):
     """Whisker-model physics steps per second: the C rollout on every core, and MJX on a GPU."""
-    import os
 
     from tactile_bb.sim.physics import mjx_rollout_fn, rollout_c
     from tactile_bb.sim.whisker import POLE, WhiskerSpec

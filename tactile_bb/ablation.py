@@ -24,16 +24,27 @@ from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
 from tactile_bb.sim.arena import paper_arena, random_arena
 from tactile_bb.sweep import run_sweep
 
-MODES = {
-    "paper": MappingSettings(),
-    "no_walls": FusedSettings(walls=False),
-    "no_free_space": FusedSettings(free_space=False),
-    "nearest_side": FusedSettings(side_rule="nearest"),
-    "all": FusedSettings(),
-    "told_sizes": FusedSettings(table_sizes=None),  # everything, told the arena's table size
+# Each fused mode is the device's defaults (``FusedSettings.for_device``) with these
+# fields changed, resolved when the ablation runs: importing starts no JAX backend.
+_FUSED_CHANGES = {
+    "no_walls": dict(walls=False),
+    "no_free_space": dict(free_space=False),
+    "nearest_side": dict(side_rule="nearest"),
+    "all": {},
+    "told_sizes": dict(table_sizes=None),  # everything, told the arena's table size
 }
+MODES = ("paper",) + tuple(_FUSED_CHANGES)
 SCORES = ("precision", "recall", "f1", "centre_error", "size_error", "size_accuracy", "class_confusion", "post_f1",
           "object_f1", "phantoms", "phantoms_near_walls", "map_tables", "runtime_s")
+
+
+def mode_settings(mode: str, platform: str | None = None) -> MappingSettings | FusedSettings:
+    """The settings of ``mode``: the paper's per-pose experiment, or a fused map at the
+    defaults of the device ``platform`` ("cpu", "gpu", "tpu"; None: JAX's default
+    backend) with the mode's change."""
+    if mode not in MODES:
+        raise ValueError(f"mode: unknown {mode!r}; choose from {sorted(MODES)}")
+    return MappingSettings() if mode == "paper" else FusedSettings.for_device(platform, **_FUSED_CHANGES[mode])
 
 
 def _arena(index: int, sizes=None, num_chairs: int = 0, num_posts: int = 0):
@@ -69,7 +80,7 @@ def run_ablation(num_arenas: int, out, noises=("noiseless", "realistic", "noisy"
     arenas = list(range(num_arenas + 1))
     summary = []
     for mode in modes:
-        settings = MODES[mode]
+        settings = mode_settings(mode)
         if classes is not None and isinstance(settings, FusedSettings) and mode != "told_sizes":
             settings = dataclasses.replace(settings, table_sizes=tuple(map(tuple, classes)))
         rows = run_sweep(lambda index: _arena(index, sizes, num_chairs, num_posts), list(noises), arenas, out / mode,

@@ -542,6 +542,21 @@ def test_ablation_summarises_resumable_sweeps(tmp_path, monkeypatch):
         ablation.run_ablation(1, tmp_path, modes=("walls_only",))
 
 
+def test_ablation_modes_are_the_devices_defaults_with_one_change():
+    from tactile_bb.ablation import MODES, mode_settings
+    from tactile_bb.mapping import MappingSettings
+    from tactile_bb.mapping.fused import ACCELERATOR_RUNGS
+
+    assert mode_settings("paper") == MappingSettings()
+    assert mode_settings("all", "cpu") == FusedSettings()
+    assert mode_settings("no_walls", "cpu") == FusedSettings(walls=False)
+    assert mode_settings("told_sizes", "gpu") == FusedSettings.for_device("gpu", table_sizes=None)
+    # On a card every fused mode has the card's ladder, so the modes differ in their change alone.
+    assert {mode_settings(m, "gpu").num_rungs for m in MODES if m != "paper"} == {ACCELERATOR_RUNGS}
+    with pytest.raises(ValueError, match="mode: unknown 'walls_only'"):
+        mode_settings("walls_only")
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 def test_incremental_map_equals_the_batch_map_in_distribution():
