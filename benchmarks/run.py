@@ -35,11 +35,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 import tactile_bb as tbb  # noqa: E402
-from tactile_bb.compilation import use_quick_cpu_compilation  # noqa: E402
+from tactile_bb.compilation import use_quick_compilation  # noqa: E402
 from tactile_bb.files import atomic_write, write_json  # noqa: E402
 from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
 
-use_quick_cpu_compilation()  # as the CLI does: a lighter LLVM level on a CPU,
+use_quick_compilation()  # as the CLI does: a lighter LLVM level on a CPU, every core on a GPU's,
 use_cpu_cores()  # and batches spread over every core
 from tactile_bb.inference import Problem, SamplerConfig  # noqa: E402
 from tactile_bb.inference.reference import reference_chains  # noqa: E402
@@ -286,9 +286,9 @@ def bench_moves(quick, chains=None):
 
 _FIRST_AND_SECOND = """
 import sys, time
-from tactile_bb.compilation import use_compilation_cache, use_quick_cpu_compilation
+from tactile_bb.compilation import use_compilation_cache, use_quick_compilation
 from tactile_bb.parallel import use_cpu_cores
-use_quick_cpu_compilation()
+use_quick_compilation()
 use_cpu_cores(warn=False)
 use_compilation_cache()
 from tactile_bb.sim.arena import paper_arena

@@ -454,12 +454,12 @@ def _session_key(args) -> str:
 
 
 def main(argv=None) -> int:
-    from tactile_bb.compilation import use_compilation_cache, use_quick_cpu_compilation
+    from tactile_bb.compilation import use_compilation_cache, use_quick_compilation
     from tactile_bb.exported import preloading
     from tactile_bb.parallel import use_cpu_cores
 
     args = build_parser().parse_args(argv)
-    use_quick_cpu_compilation()  # before JAX starts: it reads XLA_FLAGS once
+    use_quick_compilation()  # before JAX starts: it reads XLA_FLAGS once
     use_cpu_cores(warn=False)  # batches spread over every CPU core (no effect on a GPU or once JAX started)
     use_compilation_cache()  # later runs load what a first run compiled
     try:

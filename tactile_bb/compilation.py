@@ -20,8 +20,22 @@ from tactile_bb.exported import use_exported_store
 ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") disables it
 ENV_EXPORTED = "TACTILE_BB_EXPORTED"  # "off" (or "0") keeps the exported-program store off
 OPT_FLAG = "--xla_backend_optimization_level"
+GPU_THREADS_FLAG = "--xla_gpu_force_compilation_parallelism"
 # Any PJRT plugin (CUDA, ROCm) installs the jax_plugins namespace; TPUs come with libtpu.
-ACCELERATOR_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu")
+GPU_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin")
+ACCELERATOR_PLUGINS = GPU_PLUGINS + ("libtpu",)
+
+
+def _installed(plugins) -> bool:
+    return any(importlib.util.find_spec(name) for name in plugins)
+
+
+def use_quick_compilation() -> None:
+    """The command line's compiler settings, before JAX starts its backends: a lighter
+    LLVM level on a CPU (``use_quick_cpu_compilation``), and a GPU program's LLVM
+    module compiled on every core (``use_parallel_gpu_compilation``)."""
+    use_quick_cpu_compilation()
+    use_parallel_gpu_compilation()
 
 
 def use_quick_cpu_compilation(level: int = 1) -> bool:
@@ -35,9 +49,27 @@ def use_quick_cpu_compilation(level: int = 1) -> bool:
     stands) or an accelerator plugin is installed (the flag would reach its compiler
     too). Returns whether it set the flag."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if OPT_FLAG in flags or any(importlib.util.find_spec(name) for name in ACCELERATOR_PLUGINS):
+    if OPT_FLAG in flags or _installed(ACCELERATOR_PLUGINS):
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {OPT_FLAG}={int(level)}".strip()
+    return True
+
+
+def use_parallel_gpu_compilation(threads: int | None = None) -> bool:
+    """Let XLA's GPU compiler split a program's LLVM module over ``threads`` host threads
+    (default: the cores this process may run on; XLA's default is one).
+
+    On one H200 with 16 host cores a first one-round fused map took 69.3 and 69.4 s
+    with it against 73.4 and 87.3 s without (XLA's compile of it 49.7-49.8 s against
+    55.1-62.4 s), and mapped the same. Sets ``XLA_FLAGS``, so it must run before JAX
+    starts its backends. Changes nothing where the flag is already set, no GPU plugin
+    is installed, or only one thread is given. Returns whether it set the flag."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if threads is None:
+        threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if GPU_THREADS_FLAG in flags or threads < 2 or not _installed(GPU_PLUGINS):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {GPU_THREADS_FLAG}={int(threads)}".strip()
     return True
 
 

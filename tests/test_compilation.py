@@ -66,3 +66,23 @@ def test_quick_cpu_compilation_sets_the_level_once_and_keeps_a_users_choice(monk
     monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_plugins")  # a GPU plugin
     assert not compilation.use_quick_cpu_compilation()
     assert "XLA_FLAGS" not in os.environ
+
+
+def test_parallel_gpu_compilation_only_where_a_gpu_plugin_is_installed(monkeypatch):
+    from tactile_bb import compilation
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: None)  # a CPU-only install
+    assert not compilation.use_parallel_gpu_compilation(16)
+    assert "XLA_FLAGS" not in os.environ
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "libtpu")  # a TPU's only
+    assert not compilation.use_parallel_gpu_compilation(16)
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_cuda12_plugin")
+    assert not compilation.use_parallel_gpu_compilation(1)  # one thread: nothing to split
+    compilation.use_quick_compilation()  # both settings, as the command line asks for them
+    threads = len(os.sched_getaffinity(0))
+    expected = f"--xla_gpu_force_compilation_parallelism={threads}" if threads > 1 else None
+    assert os.environ.get("XLA_FLAGS") == expected  # the CPU's level is not set beside a GPU plugin
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_force_compilation_parallelism=3")
+    assert not compilation.use_parallel_gpu_compilation(16)  # a user's choice stands
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_force_compilation_parallelism=3"
