@@ -1,5 +1,6 @@
-"""Compile less: JAX's persistent compilation cache and a lighter CPU optimisation
-level, both on by default for the command line.
+"""Compile less: JAX's persistent compilation cache, a lighter CPU optimisation level
+and a GPU compile spread over the host's cores, all on by default for the command
+line.
 
 A first ``tactile-bb map`` spends most of its time compiling; with the cache, later
 processes load the compiled programs from disk instead (JAX keys each entry by the
