@@ -58,7 +58,8 @@ def use_quick_cpu_compilation(level: int = 1) -> bool:
 
 def use_parallel_gpu_compilation(threads: int | None = None) -> bool:
     """Let XLA's GPU compiler split a program's LLVM module over ``threads`` host threads
-    (default: the cores this process may run on; XLA's default is one).
+    (default: the machine's cores, as ``parallel.use_cpu_cores`` counts them; XLA's
+    default is one).
 
     On one H200 with 16 host cores a first one-round fused map took 69.3 and 69.4 s
     with it against 73.4 and 87.3 s without (XLA's compile of it 49.7-49.8 s against
@@ -67,7 +68,7 @@ def use_parallel_gpu_compilation(threads: int | None = None) -> bool:
     is installed, or only one thread is given. Returns whether it set the flag."""
     flags = os.environ.get("XLA_FLAGS", "")
     if threads is None:
-        threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        threads = os.cpu_count() or 1
     if GPU_THREADS_FLAG in flags or threads < 2 or not _installed(GPU_PLUGINS):
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {GPU_THREADS_FLAG}={int(threads)}".strip()

@@ -80,7 +80,7 @@ def test_parallel_gpu_compilation_only_where_a_gpu_plugin_is_installed(monkeypat
     monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_cuda12_plugin")
     assert not compilation.use_parallel_gpu_compilation(1)  # one thread: nothing to split
     compilation.use_quick_compilation()  # both settings, as the command line asks for them
-    threads = len(os.sched_getaffinity(0))
+    threads = os.cpu_count() or 1
     expected = f"--xla_gpu_force_compilation_parallelism={threads}" if threads > 1 else None
     assert os.environ.get("XLA_FLAGS") == expected  # the CPU's level is not set beside a GPU plugin
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_force_compilation_parallelism=3")
