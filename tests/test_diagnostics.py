@@ -1,8 +1,11 @@
 """R-hat at its edges: draws that agree give 1, draws with no within-chain spread in
 some split give infinity (never NaN, which a stop rule would read as mixed), with no
-warning from ArviZ's division by zero."""
+warning from ArviZ's division by zero; and ArviZ imported on a background thread."""
 
 import math
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -37,3 +40,22 @@ def test_mixed_chains_give_about_one():
 def test_draws_must_be_chains_by_steps():
     with pytest.raises(ValueError, match="draws must have shape"):
         rhat(np.zeros(10))
+
+
+def test_arviz_imported_once_on_a_background_thread():
+    # A fresh interpreter: this one has ArviZ imported already.
+    code = textwrap.dedent("""
+        import sys, threading
+        import tactile_bb.inference.diagnostics
+        D = sys.modules["tactile_bb.inference.diagnostics"]
+        assert "arviz" not in sys.modules
+        D.import_arviz_in_background(); D.import_arviz_in_background()
+        (thread,) = D._IMPORTING
+        assert thread is not threading.main_thread() and thread.daemon
+        thread.join()
+        assert "arviz" in sys.modules
+        print(D.rhat([[1.0, 2.0, 3.0, 4.0], [2.0, 1.0, 4.0, 3.0]]) > 0)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-1] == "True"

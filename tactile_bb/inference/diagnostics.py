@@ -2,10 +2,35 @@
 
 from __future__ import annotations
 
+import importlib
 import math
+import sys
+import threading
 import warnings
 
 import numpy as np
+
+_IMPORTING: list[threading.Thread] = []
+
+
+def import_arviz_in_background() -> None:
+    """Start importing ArviZ on a daemon thread, once per process, for a caller that
+    will ask for a diagnostic later (the fused map's stop rule, after its first round).
+    The import takes 2-3 s of Python (xarray, pandas, matplotlib); JAX's compiles and
+    device waits release the interpreter, so it finishes behind them. A later
+    ``import arviz`` waits for the thread's, and raises any error it had."""
+    if "arviz" in sys.modules or _IMPORTING:
+        return
+    thread = threading.Thread(target=_import_arviz, name="tactile_bb-import-arviz", daemon=True)
+    _IMPORTING.append(thread)
+    thread.start()
+
+
+def _import_arviz() -> None:
+    try:
+        importlib.import_module("arviz")
+    except Exception:  # raised again by the import of the diagnostic that needs it
+        pass
 
 
 def acceptance_rates(accepted, valid, names) -> dict[str, float]:

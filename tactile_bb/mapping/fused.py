@@ -33,6 +33,7 @@ from tactile_bb.distributed import Share
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import geometric_ladder, rhat
+from tactile_bb.inference.diagnostics import import_arviz_in_background
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
                                        run_fused, run_jit, rung_ordered_states)
@@ -596,6 +597,10 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     xy, theta = xy[touched], theta[touched]
     label = f"inference ({len(theta)} reports, {settings.num_rungs} x {settings.num_chains} chains)"
     stages.begin(label)
+    # The stop rule's R-hat after the first round needs ArviZ; started here, its import
+    # runs while the sampler's program loads and runs (before this, beside the contacts
+    # stage's Python, it only slowed that down).
+    import_arviz_in_background()
     saved = None
     if checkpoint is not None:
         digest = digest_of("fused map", dataclasses.asdict(settings), dataclasses.asdict(params), int(seed),
