@@ -1,4 +1,5 @@
-"""Spreading batches over CPU cores: importing starts no JAX backend, and a batch (and
+"""Spreading batches over CPU cores: importing starts no JAX backend (nor imports SciPy,
+ArviZ, Matplotlib, pandas or MuJoCo), and a batch (and
 a tempering run's ladders) split over one, two or four CPU devices gives the same
 numbers (pytest-timeout, not a fixed subprocess timeout, bounds each test: load must
 not fail it)."""
@@ -20,12 +21,16 @@ def _python(code: str) -> str:
 
 
 def test_importing_the_package_starts_no_jax_backend():
+    # Nor imports the heavy libraries a map does not need at start (SciPy alone took
+    # 1 s of every command's start): they are imported where they are used.
     code = """
-        import tactile_bb, tactile_bb.cli, tactile_bb.mapping, tactile_bb.sim, tactile_bb.inference
+        import sys
+        import tactile_bb, tactile_bb.cli, tactile_bb.mapping, tactile_bb.mapping.fused, tactile_bb.sim, tactile_bb.inference
         from jax._src import xla_bridge
-        print(xla_bridge.backends_are_initialized())
+        heavy = sorted({name.split(".")[0] for name in sys.modules} & {"scipy", "arviz", "matplotlib", "pandas", "mujoco"})
+        print(xla_bridge.backends_are_initialized(), heavy)
     """
-    assert _python(code) == "False"
+    assert _python(code) == "False []"
 
 
 _MAP_ON_DEVICES = """

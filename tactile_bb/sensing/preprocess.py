@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
-from scipy import signal
 
 MIN_SAMPLES = 32
 
@@ -36,6 +35,8 @@ def butter_lowpass(cutoff_hz: float = 17.0, sample_rate_hz: float = 2000.0, orde
     """Butterworth low-pass as second-order sections ``[n, 6]`` (the paper: 17 Hz)."""
     if not 0 < cutoff_hz < sample_rate_hz / 2:
         raise ValueError(f"cutoff_hz must lie in (0, {sample_rate_hz / 2}), got {cutoff_hz}")
+    from scipy import signal  # not at import (1 s, scipy.stats with it): the mapping path does not need it
+
     return signal.butter(order, cutoff_hz, fs=sample_rate_hz, output="sos")
 
 
@@ -57,6 +58,8 @@ def _sosfilt(sos, x, zi):
 
 def filtfilt(sos: np.ndarray, x: Float[Array, " T"]) -> Float[Array, " T"]:
     """Zero-phase filtering of one channel, as ``scipy.signal.sosfiltfilt`` (odd padding)."""
+    from scipy import signal
+
     sos = np.asarray(sos, float)
     zi = signal.sosfilt_zi(sos)  # steady state per unit step; scaled by the first sample
     padlen = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))

@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from tactile_bb.sim.physics import Backend, read_sensor, rollout
 from tactile_bb.sim.whisker import LEG, POLE, WALL, Obstacle, WhiskerSpec
@@ -80,6 +79,8 @@ def base_path(start, segments, dt: float) -> np.ndarray:
 def obstacle_in_follicles(robot: PhysicalRobot, base: np.ndarray, obstacle) -> tuple[np.ndarray, np.ndarray]:
     """Pose of a static obstacle ``(x, y, theta)`` in every whisker's follicle frame along
     the base path ``[steps, 3]``: positions ``[W, steps, 3]`` and (w, x, y, z) quaternions."""
+    from scipy.spatial.transform import Rotation  # not at import: the mapping path does not need SciPy
+
     ox, oy, otheta = (float(v) for v in obstacle)
     positions, quats = [], []
     for alpha in robot.mount_angles:

@@ -27,7 +27,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import quad
 
 
 
@@ -121,6 +120,8 @@ class WhiskerSpec:
 def beam_tip_deflection(spec: WhiskerSpec, force: float, load_at: float | None = None) -> float:
     """Small-deflection displacement (m) at ``load_at`` (arc length, default the tip) of the
     tapered cantilever under a point ``force`` (N) there: int (a - s)^2 F / (E I(s)) ds."""
+    from scipy.integrate import quad  # not at import: the mapping path does not need SciPy
+
     a = spec.total_length if load_at is None else load_at
     value, _ = quad(lambda s: (a - s) ** 2 / (spec.youngs_modulus * spec.second_moment(s)),
                     spec.follicle_length, a, limit=200)
