@@ -1,8 +1,7 @@
 """Spreading batches over CPU cores: importing starts no JAX backend (nor imports SciPy,
-ArviZ, Matplotlib, pandas or MuJoCo), and a batch (and
-a tempering run's ladders) split over one, two or four CPU devices gives the same
-numbers (pytest-timeout, not a fixed subprocess timeout, bounds each test: load must
-not fail it)."""
+ArviZ, Matplotlib, pandas or MuJoCo), and a batch (and a tempering run's ladders)
+split over one, two or four CPU devices gives the same numbers (pytest-timeout, not a
+fixed subprocess timeout, bounds each test: load must not fail it)."""
 
 import json
 import subprocess

@@ -33,8 +33,8 @@ from tactile_bb.distributed import Share
 from tactile_bb.geometry import wrap_angle
 from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import geometric_ladder, rhat
-from tactile_bb.inference.diagnostics import import_arviz_in_background
 from tactile_bb.inference import proposals as Q
+from tactile_bb.inference.diagnostics import import_arviz_in_background
 from tactile_bb.inference.fused import (FusedConfig, FusedProblem, FusedRun, concatenate_runs, initial_states,
                                        run_fused, run_jit, rung_ordered_states)
 from tactile_bb.mapping.ladders import block_of, fewest, gathered_counts, gathered_run

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-
 @dataclass(frozen=True)
 class Obstacle:
     """A kinematic obstacle: a ``"box"`` (half sizes, m) or an upright ``"capsule"``
