@@ -1,6 +1,7 @@
 """Checkpoints: a fused map stopped after a round resumes to the uninterrupted run's
 state bit for bit, and a checkpoint that cannot be resumed is named, never used."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -75,6 +76,23 @@ def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypat
     (tmp_path / "job" / "fused-0-of-2.json").write_text("{}")
     with pytest.raises(CheckpointError, match="fused-0-of-2.json, saved by a run of another number of processes"):
         run_fused_mapping(ARENA, "realistic", 0, SETTINGS, checkpoint=tmp_path / "job", resume=True)
+
+
+def test_rounds_stop_only_once_the_map_held_still(monkeypatch):
+    # The count's rule passes at every reading here, so the map's check alone decides.
+    monkeypatch.setattr(fused_mapping, "count_rhat", lambda counts, burn_in: 1.0)
+    monkeypatch.setattr(fused_mapping, "round_drift", lambda counts, num_samples: 0.0)
+    asked = []
+
+    def still(samples, settings, now=None):  # held still once two rounds ran
+        asked.append(samples.table_active.shape[:2])
+        return samples.table_active.shape[0] >= 2 * settings.num_samples
+
+    monkeypatch.setattr(fused_mapping, "map_held_still", still)
+    result = run_fused_mapping(ARENA, "realistic", 0, dataclasses.replace(SETTINGS, min_rounds=1))
+    # Every ladder's records after rounds 1 and 2, then the summary's reading of the stop.
+    assert asked == [(20, SETTINGS.num_chains), (40, SETTINGS.num_chains), (40, SETTINGS.num_chains)]
+    assert result.metrics["rounds"] == 2 and result.metrics["stopped"] == "mixed"
 
 
 def _saved(tmp_path):

@@ -13,7 +13,8 @@ from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
 from tactile_bb.inference import geometric_ladder
 from tactile_bb.mapping.fused import (ACCELERATOR_RUNGS, FusedSettings, _leader_clusters, fused_config,
-                                      run_fused_mapping, score_fused, stop_reason, summarise, summarise_posts)
+                                      map_held_still, run_fused_mapping, score_fused, stop_reason, summarise,
+                                      summarise_posts)
 from tactile_bb.mapping.scoring import heading_error
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
@@ -511,6 +512,49 @@ def test_rounds_go_on_while_agreeing_chains_still_find_tables():
     assert stop_reason(disagreeing, settings) is None  # flat, but the ladders disagree
     with pytest.raises(ValueError, match="max_count_drift"):
         FusedSettings(max_count_drift=-1.0)
+
+def _records_of_tables(tables_of_record, max_tables=3):
+    """Samples of two chains that both hold, at record ``n``, the tables (poses)
+    ``tables_of_record[n]``: no legs."""
+    N, C, K = len(tables_of_record), 2, max_tables
+    table_pose, table_active = np.zeros((N, C, K, 3)), np.zeros((N, C, K), bool)
+    for n, poses in enumerate(tables_of_record):
+        table_pose[n, :, :len(poses)], table_active[n, :, :len(poses)] = poses, True
+    no_legs = np.zeros((N, C, 1), np.int32)
+    counts = lambda x: x.sum(-1)[:, None, :].astype(np.int32)  # noqa: E731
+    return F.FusedSamples(*map(jnp.asarray, (table_pose, table_active,
+                                            np.broadcast_to(np.asarray(PARAMS.table_size), (N, C, K, 3)),
+                                            np.zeros((N, C, 1, 3)), np.ones((N, C, 1)), no_legs - 1, no_legs - 1,
+                                            no_legs.astype(bool), np.zeros((N, 1, C)), counts(table_active),
+                                            np.zeros((N, 1, C), np.int32), np.zeros((N, 1, C), np.int32))))
+
+
+def test_rounds_go_on_until_the_confident_tables_hold_still():
+    # Rounds of 4 records; each map keeps the second half of its records.
+    settings = FusedSettings(num_samples=4, min_rounds=2, max_rounds=8)
+    a, b = [10.0, 5.0, 0.3], [20.0, 20.0, 0.0]
+    assert map_held_still(_records_of_tables([[a]] * 8), settings)
+    # The same table turned by a half turn is the same table.
+    assert map_held_still(_records_of_tables([[a]] * 4 + [[[10.05, 5.0, 0.3 - math.pi]]] * 4), settings)
+    # A table found in the last round: the map one round before (records 2-3) lacks it.
+    assert not map_held_still(_records_of_tables([[a]] * 4 + [[a, b]] * 4), settings)
+    # As many tables, but one moved by 2 dm: no match.
+    assert not map_held_still(_records_of_tables([[a, b]] * 4 + [[[12.0, 5.0, 0.3], b]] * 4), settings)
+    # A table held in under half the draws is not confident: its coming and going is no change.
+    flicker = [[a, b] if n % 4 == 0 else [a] for n in range(8)]
+    assert map_held_still(_records_of_tables(flicker), settings)
+
+    asked = []
+    answer = lambda value: lambda: asked.append(value) or value  # noqa: E731
+    agreeing = np.ones((8, 4))
+    assert stop_reason(agreeing, settings, answer(False)) is None
+    assert stop_reason(agreeing, settings, answer(True)) == "mixed"
+    assert stop_reason(agreeing, dataclasses.replace(settings, hold_still=False), answer(False)) == "mixed"
+    disagreeing = np.stack([np.full(8, 2), np.full(8, 4)] * 2, 1)
+    assert stop_reason(disagreeing, settings, answer(True)) is None
+    assert stop_reason(np.ones((32, 4)), settings, answer(False)) == "max_rounds"
+    assert asked == [False, True]  # only where the count's rule passed, and hold_still is on
+
 
 def test_ablation_summarises_resumable_sweeps(tmp_path, monkeypatch):
     from tactile_bb import ablation

@@ -10,8 +10,9 @@ pose covariance, and its legs; the wall pieces of the best chain.
 
 ``run_fused_mapping`` does all of it in one batch, continuing the chains (one
 compiled run, rounds of ``num_samples`` records) until the R-hat of the table count
-over the ladders reaches ``target_rhat`` and the count stops drifting between rounds
-(``stop_reason``), or ``max_rounds`` ran; ``FusedMapper`` does
+over the ladders reaches ``target_rhat``, the count stops drifting between rounds and
+the map's confident tables are those of the round before (``stop_reason``), or
+``max_rounds`` ran; ``FusedMapper`` does
 it along the trajectory, one stretch of poses at a time, each run warm-started from
 the last with every state kept at its rung.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +87,10 @@ class FusedSettings:
     # finding tables (they all climb together): the drift between rounds sees that.
     target_rhat: float = 1.1
     max_count_drift: float = 0.5
+    # The count's R-hat also dips under target_rhat by chance while the ladders still
+    # disagree on a table; with hold_still the rounds go on until, besides, the map's
+    # confident tables (existence >= existence_threshold) are those of one round before.
+    hold_still: bool = True
     min_rounds: int = 2
     max_rounds: int = 8
     existence_threshold: float = 0.5
@@ -116,6 +122,8 @@ class FusedSettings:
             raise ValueError(f"FusedSettings.beta_min must lie in (0, 1], got {self.beta_min}")
         if not self.target_rhat >= 1:
             raise ValueError(f"FusedSettings.target_rhat must be >= 1, got {self.target_rhat}")
+        if not isinstance(self.hold_still, bool):
+            raise ValueError(f"FusedSettings.hold_still must be True or False, got {self.hold_still!r}")
         if not self.max_count_drift >= 0:
             raise ValueError(f"FusedSettings.max_count_drift must be >= 0, got {self.max_count_drift}")
         if not 0 <= self.burn_in < 1:
@@ -276,7 +284,25 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
     over ladders, swap and move rates, overflow)."""
     samples = jax.tree.map(np.asarray, run.samples)
     records = samples.table_active.shape[0]
-    start = int(settings.burn_in * records)
+    tables, draws = _map_tables(samples, settings)
+    counts = cold_table_counts(run)
+    diagnostics = {
+        "rhat_num_tables": count_rhat(counts, settings.burn_in),
+        "rounds": records // settings.num_samples,
+        "count_drift": round_drift(counts, settings.num_samples),
+        "stopped": stop_reason(counts, settings, lambda: map_held_still(samples, settings, tables)),
+        "swap_rates": run.stats.swap_rates(),
+        "acceptance": run.stats.acceptance(),
+        "capacity_overflow": int(np.asarray(run.stats.overflow)),
+        "draws": int(draws),
+    }
+    return tables, diagnostics
+
+
+def _map_tables(samples, settings: FusedSettings) -> tuple[list[dict], int]:
+    """``summarise``'s tables of NumPy samples (every record; burn-in is dropped here),
+    and the number of draws after burn-in."""
+    start = int(settings.burn_in * samples.table_active.shape[0])
     samples = _one_copy_of_squares(jax.tree.map(lambda x: x[start:], samples))
     active = samples.table_active  # [N, C, K]
     draws = active.shape[0] * active.shape[1]
@@ -301,19 +327,7 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
                        "covariance": np.asarray(cov, float).tolist(),
                        **_cluster_size(sizes[members], settings),
                        "legs": _cluster_legs(samples, rows[members], turns), "samples": int(len(members))})
-    tables = sorted(tables, key=lambda t: -t["existence"])
-    counts = cold_table_counts(run)
-    diagnostics = {
-        "rhat_num_tables": count_rhat(counts, settings.burn_in),
-        "rounds": records // settings.num_samples,
-        "count_drift": round_drift(counts, settings.num_samples),
-        "stopped": stop_reason(counts, settings),
-        "swap_rates": run.stats.swap_rates(),
-        "acceptance": run.stats.acceptance(),
-        "capacity_overflow": int(np.asarray(run.stats.overflow)),
-        "draws": int(draws),
-    }
-    return tables, diagnostics
+    return sorted(tables, key=lambda t: -t["existence"]), draws
 
 
 def _one_copy_of_squares(samples):
@@ -653,10 +667,12 @@ def round_drift(counts: np.ndarray, num_samples: int) -> float:
     return float(counts[-num_samples:].mean() - counts[-2 * num_samples:-num_samples].mean())
 
 
-def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
+def stop_reason(counts: np.ndarray, settings: FusedSettings, still: Callable[[], bool] | None = None) -> str | None:
     """Why the rounds may stop, given the table counts ``[N, C]`` of the rounds so far,
     or None while they must go on: "mixed" once R-hat and the drift are both small
-    (a NaN R-hat, one ladder, counts as small), "max_rounds" at the cap."""
+    (a NaN R-hat, one ladder, counts as small) and, with ``settings.hold_still``,
+    ``still()`` says the map held still (``map_held_still``; asked only then, and
+    taken as true where None); "max_rounds" at the cap."""
     rounds = counts.shape[0] // settings.num_samples
     if rounds >= settings.max_rounds:
         return "max_rounds"
@@ -664,8 +680,29 @@ def stop_reason(counts: np.ndarray, settings: FusedSettings) -> str | None:
         return None
     drift = round_drift(counts, settings.num_samples)
     if not count_rhat(counts, settings.burn_in) > settings.target_rhat and not abs(drift) > settings.max_count_drift:
-        return "mixed"
+        if not settings.hold_still or still is None or still():
+            return "mixed"
     return None
+
+
+def map_held_still(samples, settings: FusedSettings, now: list[dict] | None = None) -> bool:
+    """Whether the map of ``samples`` (a run's, every record so far; ``summarise``'s
+    tables) holds the confident tables (existence >= ``existence_threshold``) of the
+    map one round (``num_samples`` records) before: as many, each matched to its own
+    within ``match_distance`` and ``match_angle`` (mod a half turn). ``now``: the
+    tables of all of ``samples``, where already summarised. The map's cost, O(records
+    x tables) on the host, is paid only where the count's rule passes."""
+    samples = jax.tree.map(np.asarray, samples)
+    records = samples.table_active.shape[0]
+    earlier = jax.tree.map(lambda x: x[:max(records - settings.num_samples, 0)], samples)
+    now = _map_tables(samples, settings)[0] if now is None else now
+    poses = lambda tables: np.asarray([t["pose"] for t in tables if t["existence"] >= settings.existence_threshold],
+                                      float).reshape(-1, 3)
+    after, before = poses(now), poses(_map_tables(earlier, settings)[0])
+    if len(after) != len(before):
+        return False
+    match = match_tables(after, before, settings.match_distance, settings.match_angle)
+    return bool(np.all(match >= 0) and len(np.unique(match)) == len(match))
 
 
 def checkpoint_name(share: Share = Share()) -> str:
@@ -725,8 +762,12 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
     if rounds == 0:
         next_round()
         rounds = 1
+    def still():  # every ladder's samples of the rounds so far (a collective in a job, reached by all)
+        records = rounds * settings.num_samples
+        return map_held_still(jax.tree.map(lambda x: x[:records], gathered_run(run, share).samples), settings)
+
     while stop_reason(counts := gathered_counts(cold_table_counts(run)[:rounds * settings.num_samples], share),
-                      settings) is None:
+                      settings, still) is None:
         on_round(rounds, count_rhat(counts, settings.burn_in))
         next_round()
         rounds += 1
