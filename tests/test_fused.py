@@ -513,6 +513,7 @@ def test_rounds_go_on_while_agreeing_chains_still_find_tables():
     with pytest.raises(ValueError, match="max_count_drift"):
         FusedSettings(max_count_drift=-1.0)
 
+
 def _records_of_tables(tables_of_record, max_tables=3):
     """Samples of two chains that both hold, at record ``n``, the tables (poses)
     ``tables_of_record[n]``: no legs."""

@@ -762,6 +762,7 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
     if rounds == 0:
         next_round()
         rounds = 1
+
     def still():  # every ladder's samples of the rounds so far (a collective in a job, reached by all)
         records = rounds * settings.num_samples
         return map_held_still(jax.tree.map(lambda x: x[:records], gathered_run(run, share).samples), settings)
