@@ -35,7 +35,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 import tactile_bb as tbb  # noqa: E402
-from tactile_bb.compilation import use_quick_compilation  # noqa: E402
+from tactile_bb.compilation import threefry_kernels, use_quick_compilation  # noqa: E402
 from tactile_bb.files import atomic_write, write_json  # noqa: E402
 from tactile_bb.parallel import shard_batch, use_cpu_cores  # noqa: E402
 
@@ -249,7 +249,8 @@ def bench_time_to_map(quick):
     def run(seed, multiple, trace, num_chains):
         sched = jnp.concatenate([schedule, jnp.ones((multiple - 1) * schedule.shape[0], schedule.dtype)])
         keys = jax.random.split(jax.random.key(seed), poses.shape[0])
-        return anneal_many_jit(keys, params, shapelets, domains, empty, sched, num_chains, config, trace)
+        with threefry_kernels():  # as the map lowers it
+            return anneal_many_jit(keys, params, shapelets, domains, empty, sched, num_chains, config, trace)
 
     reference = np.asarray(run(100, 20, False, max(chain_counts)).states.map_log_joint).max(-1)  # [problems]
     rows = []
@@ -448,9 +449,10 @@ def bench_compile(quick):
     _, params, _, shapelets, domains, empty = paper_map_batch(settings)
     keys = jax.random.split(jax.random.key(1), poses.shape[0])
     boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (poses.shape[0],) + x.shape), empty)
-    rows += timed_stage("inference", lambda: anneal_many_jit.lower(
-        keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains, settings.sampler_config(),
-        False))
+    with threefry_kernels():  # as the map lowers it
+        rows += timed_stage("inference", lambda: anneal_many_jit.lower(
+            keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
+            settings.sampler_config(), False))
     rows += timed_stage("polish", lambda: _polish_jit.lower(params, boards, shapelets, settings.polish_steps))
     return rows
 
@@ -602,8 +604,9 @@ def bench_scaling(quick, chain_counts=None, pose_counts=None):
         index = np.arange(count) % poses.shape[0]
         batch = (jax.random.split(jax.random.key(1), count), jax.tree.map(lambda x: x[index], queues), domains[index])
         batch = shard_batch(batch, count)
-        run, size = _compiled(lambda k, sh, d: anneal_many_jit(k, params, sh, d, empty, schedule, settings.num_chains,
-                                                               sampler).states.log_joint, *batch)
+        with threefry_kernels():  # as the map lowers it
+            run, size = _compiled(lambda k, sh, d: anneal_many_jit(k, params, sh, d, empty, schedule,
+                                                                   settings.num_chains, sampler).states.log_joint, *batch)
         yield ("scaling_poses_s", count, timed(run, *batch, repeats=1 if count >= 1000 else 3, min_time=0.0), "s")
         yield ("scaling_poses_bytes", count, size, "bytes")
 

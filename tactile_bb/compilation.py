@@ -1,6 +1,6 @@
 """Compile less: JAX's persistent compilation cache, a lighter CPU optimisation level
 and a GPU compile spread over the host's cores, all on by default for the command
-line.
+line; and GPU random hashes as kernels, which the per-pose map lowers with.
 
 A first ``tactile-bb map`` spends most of its time compiling; with the cache, later
 processes load the compiled programs from disk instead (JAX keys each entry by the
@@ -9,9 +9,11 @@ program, the device and the JAX/XLA versions, so a stale entry is never used).
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import jax
@@ -73,6 +75,25 @@ def use_parallel_gpu_compilation(threads: int | None = None) -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {GPU_THREADS_FLAG}={int(threads)}".strip()
     return True
+
+
+@contextlib.contextmanager
+def threefry_kernels() -> Iterator[None]:
+    """Within (this thread): a program lowered for a GPU runs each threefry hash as one
+    kernel of its own (JAX's ``jax_threefry_gpu_kernel_lowering``) instead of inlining
+    its twenty rounds into the kernels that use the bits. The bits are the same; XLA
+    has less to compile, and each hash is one more kernel launch. No effect on a CPU.
+
+    Measured on one H100 (the paper's 400-pose map, fresh processes on empty caches,
+    three alternated pairs): a first map 30.9 s against 42.4 s, later maps 0.323 s
+    against 0.332 s (median of 18), the same maps. A fused-map step, a chain of small
+    kernels, took 2.4 times as long on an H200, so the fused map keeps the default."""
+    # JAX exposes the setting as a config option only; its scoped form is internal.
+    from jax._src import config as jax_config
+
+    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+    with state(True) if state is not None else contextlib.nullcontext():
+        yield
 
 
 def default_cache_dir() -> Path:

@@ -82,7 +82,7 @@ PROGRAMS_SUFFIX = ".programs"  # a session's list of the entries it used, in ord
 TRACED_LIBRARIES = ("jax", "jaxlib", "numpy", "equinox", "optimistix", "lineax")
 # JAX settings that change what a trace produces.
 TRACE_FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
-               "jax_default_matmul_precision", "jax_numpy_dtype_promotion")
+               "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_threefry_gpu_kernel_lowering")
 
 _store: dict[str, Any] = {"folder": None, "max_bytes": DEFAULT_MAX_BYTES, "preloader": None, "preloaded_s": 0.0}
 

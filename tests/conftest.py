@@ -11,6 +11,9 @@ _CACHE = tempfile.mkdtemp(prefix="tactile_bb_test_jax_cache_")
 atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# On a GPU (``-m gpu``) a test process that has run one operation holds no card's
+# memory from its subprocesses (JAX takes three quarters of it at the first by default).
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 from tactile_bb.compilation import use_quick_cpu_compilation  # noqa: E402
 

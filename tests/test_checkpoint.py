@@ -89,10 +89,16 @@ def test_rounds_stop_only_once_the_map_held_still(monkeypatch):
         return samples.table_active.shape[0] >= 2 * settings.num_samples
 
     monkeypatch.setattr(fused_mapping, "map_held_still", still)
-    result = run_fused_mapping(ARENA, "realistic", 0, dataclasses.replace(SETTINGS, min_rounds=1))
-    # Every ladder's records after rounds 1 and 2, then the summary's reading of the stop.
-    assert asked == [(20, SETTINGS.num_chains), (40, SETTINGS.num_chains), (40, SETTINGS.num_chains)]
+    summaries = []
+    summarise = fused_mapping.summarise
+    monkeypatch.setattr(fused_mapping, "summarise", lambda run, *a: summaries.append(run) or summarise(run, *a))
+    settings = dataclasses.replace(SETTINGS, min_rounds=1)
+    result = run_fused_mapping(ARENA, "realistic", 0, settings)
+    # Every ladder's records after rounds 1 and 2; the summary takes the loop's reason.
+    assert asked == [(20, SETTINGS.num_chains), (40, SETTINGS.num_chains)]
     assert result.metrics["rounds"] == 2 and result.metrics["stopped"] == "mixed"
+    # Read again on the run's samples, the rule gives the same reason.
+    assert summarise(summaries[0], settings)[1]["stopped"] == "mixed" and len(asked) == 3
 
 
 def _saved(tmp_path):

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import pytest
 
 from tactile_bb.compilation import use_compilation_cache
@@ -86,3 +87,38 @@ def test_parallel_gpu_compilation_only_where_a_gpu_plugin_is_installed(monkeypat
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_force_compilation_parallelism=3")
     assert not compilation.use_parallel_gpu_compilation(16)  # a user's choice stands
     assert os.environ["XLA_FLAGS"] == "--xla_gpu_force_compilation_parallelism=3"
+
+
+def test_threefry_kernels_lower_a_gpu_programs_hashes_as_kernels_and_key_the_store():
+    # Lowered for a GPU without one (as jax.export does): inside, each hash is one call
+    # of JAX's kernel; outside, its rounds are inlined. The exported store keys by it.
+    from tactile_bb import exported
+    from tactile_bb.compilation import threefry_kernels
+
+    def gpu_text():
+        lowered = jax.jit(lambda key: jax.random.uniform(key, (8,))).trace(jax.random.key(0))
+        return lowered.lower(lowering_platforms=("cuda",)).as_text()
+
+    outside, key_outside = gpu_text(), exported._environment_key()
+    with threefry_kernels():
+        inside, key_inside = gpu_text(), exported._environment_key()
+    assert "threefry2x32_ffi" in inside and "threefry2x32_ffi" not in outside
+    assert key_inside != key_outside and exported._environment_key() == key_outside
+
+
+def test_the_per_pose_map_lowers_its_draws_with_threefry_kernels(monkeypatch):
+    from jax._src import config as jax_config
+
+    from tactile_bb.mapping import per_pose
+    from tactile_bb.sim.arena import paper_arena
+
+    seen = []
+
+    def simulate(*args, **kwargs):
+        seen.append(jax_config.threefry_gpu_kernel_lowering.value)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(per_pose, "simulate_shapelets", simulate)
+    with pytest.raises(RuntimeError, match="stop here"):
+        per_pose.run_mapping(paper_arena(), "realistic", 0, per_pose.MappingSettings.fast())
+    assert seen == [True] and not jax_config.threefry_gpu_kernel_lowering.value

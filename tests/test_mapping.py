@@ -1,5 +1,6 @@
 import json
 import math
+import unittest.mock
 
 import jax
 import jax.numpy as jnp
@@ -225,6 +226,63 @@ def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     after = float(full(params, polished, shapelets))
     assert np.isfinite(after) and after > before + 1.0
     assert np.abs(np.asarray(polished.table_pose[0]) - start).max() > 1e-3
+
+
+def test_a_legs_parent_row_has_the_plain_gathers_values_and_gradient():
+    # The polish differentiates the log-joint through each leg's parent row; that
+    # row's gradient is summed over the legs by a reduction (the same bits from run to
+    # run on a GPU), and is the gradient the plain gather gives.
+    import equinox as eqx
+
+    from tactile_bb.models import board as board_module, logjoint
+    from tactile_bb.models.synthetic import random_scene
+    from tactile_bb.params import ModelParams
+
+    board, shapelets = random_scene(np.random.default_rng(4), num_tables=2, num_orphans=2, max_tables=4, max_legs=16)
+    assert np.sum(np.asarray(board.leg_parent) == 0) >= 2  # legs sharing a parent
+    params = ModelParams.paper()
+
+    def value_and_grad():  # traced anew at each call: it reads logjoint.parent_row then
+        def loss(table_pose, leg_pose):
+            moved = eqx.tree_at(lambda b: (b.table_pose, b.leg_pose), board, (table_pose, leg_pose))
+            return logjoint.log_joint(params, moved, shapelets)
+        return jax.jit(jax.value_and_grad(loss, (0, 1)))(board.table_pose, board.leg_pose)
+
+    ours = value_and_grad()
+    with unittest.mock.patch.object(logjoint, "parent_row", board_module.table_row):
+        plain = value_and_grad()
+    assert float(ours[0]) == float(plain[0])
+    for mine, theirs in zip(ours[1], plain[1]):
+        np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-12, atol=1e-12)
+    assert np.abs(np.asarray(ours[1][0])).max() > 0  # the tables' poses do get a gradient
+
+
+_POLISH_TWICE = """
+    import hashlib, json
+    import numpy as np
+    from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.sim import paper_arena
+    runs = [run_mapping(paper_arena(), "realistic", 1, MappingSettings()) for _ in range(2)]
+    digest = lambda x: hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
+    print(json.dumps([[digest(r.raw_tables), digest(r.tables)] for r in runs]))
+"""
+
+
+@pytest.mark.gpu
+@pytest.mark.timeout(600)
+def test_a_map_is_the_same_bits_twice_on_a_gpu():
+    """The paper arena's seed-1 map, twice in one process in float32 (a subprocess: the
+    suite runs in float64): the sampler's boards and the polished tables alike. On one
+    H100 the polished poses had differed by up to 0.003 between runs, through the
+    order of a GPU's atomic adds in the polish's gradient."""
+    import subprocess
+    import sys
+    import textwrap
+
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(_POLISH_TWICE)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    first, second = json.loads(out.stdout.strip().splitlines()[-1])
+    assert first == second
 
 
 def test_stages_split_out_the_compile_time():

@@ -276,12 +276,13 @@ def _circular_mean_pi(theta: np.ndarray, order: int = 2) -> float:
 MIN_EXISTENCE = 0.05
 
 
-def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]:
+def summarise(run: FusedRun, settings: FusedSettings, stopped: str | None = None) -> tuple[list[dict], dict]:
     """Tables of the posterior samples after burn-in, clustered across samples: each
     cluster's existence probability (the fraction of draws holding a table in it),
     mean pose, covariance and legs. Returns the map (clusters of existence >=
     ``MIN_EXISTENCE``, most probable first) and diagnostics (R-hat of the table count
-    over ladders, swap and move rates, overflow)."""
+    over ladders, swap and move rates, overflow). ``stopped``: the stop rule's reason
+    where the rounds' loop has read it on these samples (read again where None)."""
     samples = jax.tree.map(np.asarray, run.samples)
     records = samples.table_active.shape[0]
     tables, draws = _map_tables(samples, settings)
@@ -290,7 +291,8 @@ def summarise(run: FusedRun, settings: FusedSettings) -> tuple[list[dict], dict]
         "rhat_num_tables": count_rhat(counts, settings.burn_in),
         "rounds": records // settings.num_samples,
         "count_drift": round_drift(counts, settings.num_samples),
-        "stopped": stop_reason(counts, settings, lambda: map_held_still(samples, settings, tables)),
+        # Read again, the map's check would cluster the earlier records a second time.
+        "stopped": stopped or stop_reason(counts, settings, lambda: map_held_still(samples, settings, tables)),
         "swap_rates": run.stats.swap_rates(),
         "acceptance": run.stats.acceptance(),
         "capacity_overflow": int(np.asarray(run.stats.overflow)),
@@ -620,12 +622,12 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
         digest = digest_of("fused map", dataclasses.asdict(settings), dataclasses.asdict(params), int(seed),
                            jax.tree.leaves(data))
         saved = Checkpoint(checkpoint, checkpoint_name(share), digest)
-    run = _sample_until_mixed(k_fused, model, data, settings, None,
-                              lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"),
-                              checkpoint=saved, resume=resume, share=share)
+    run, stopped = _sample_until_mixed(k_fused, model, data, settings, None,
+                                       lambda done, r: stages.begin(f"{label}, round {done + 1} (R-hat {r:.2f})"),
+                                       checkpoint=saved, resume=resume, share=share)
     stages.end("inference", run.states.log_joint)
     stages.begin("summary")
-    tables, diagnostics = summarise(run, settings)
+    tables, diagnostics = summarise(run, settings, stopped)
     diagnostics["grid_overflow"] = grid_overflow
     walls = _wall_segments(run, model)
     posts = summarise_posts(run, settings, model)
@@ -724,9 +726,10 @@ def _check_layout(folder: Path, share: Share) -> None:
 
 def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, previous,
                         on_round=lambda index, rhat: None, checkpoint: Checkpoint | None = None,
-                        resume: bool = False, share: Share = Share(), config: FusedConfig | None = None) -> FusedRun:
+                        resume: bool = False, share: Share = Share(),
+                        config: FusedConfig | None = None) -> tuple[FusedRun, str]:
     """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
-    so (one compiled run); ``on_round(rounds_done, rhat)`` hears of each further
+    so (one compiled run), and its reason; ``on_round(rounds_done, rhat)`` hears of each further
     round before it runs. Round ``r`` draws from ``fold_in(key, r)`` (round 0 from
     ``key``), so the rounds saved to ``checkpoint`` and those run after a resume make
     the same run. In a multi-process job (``share``) each process runs its block of
@@ -767,15 +770,15 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
         records = rounds * settings.num_samples
         return map_held_still(jax.tree.map(lambda x: x[:records], gathered_run(run, share).samples), settings)
 
-    while stop_reason(counts := gathered_counts(cold_table_counts(run)[:rounds * settings.num_samples], share),
-                      settings, still) is None:
+    while (stopped := stop_reason(counts := gathered_counts(cold_table_counts(run)[:rounds * settings.num_samples],
+                                                            share), settings, still)) is None:
         on_round(rounds, count_rhat(counts, settings.burn_in))
         next_round()
         rounds += 1
     if held != rounds:
         raise CheckpointError(f"checkpoint {checkpoint.record}: this process saved {held} rounds, the job stopped after "
                               f"{rounds}; the processes' checkpoints are of different runs")
-    return gathered_run(run, share)
+    return gathered_run(run, share), stopped
 
 
 def _run_like(model: ArenaModel, data, settings: FusedSettings, previous, num_ladders: int) -> FusedRun:
@@ -853,6 +856,7 @@ class FusedMapper:
         self.domain = arena_domain(self.poses, robot, settings.largest_table(arena))
         self.states = None
         self.run = None
+        self.stopped = None  # why the last update's rounds stopped
         self.data = None
         self.updates = 0
         self._rasterised = np.zeros(self.poses.shape[0], bool)  # poses whose sweeps the raster holds
@@ -880,7 +884,8 @@ class FusedMapper:
         data, _ = arena_data(self.xy, self.theta, mask.reshape(-1), self._free_raster, self.domain, self.model.cell,
                              self.capacity, base=None if self.data is None else self.data.shapelets)
         key = jax.random.fold_in(self.key, self.updates)
-        self.run = _sample_until_mixed(key, self.model, data, self.settings, self.states, config=self.config)
+        self.run, self.stopped = _sample_until_mixed(key, self.model, data, self.settings, self.states,
+                                                     config=self.config)
         self.states = rung_ordered_states(self.run)
         self.data = data
         self.updates += 1
@@ -909,7 +914,7 @@ class FusedMapper:
         """The map after the last update, scored."""
         if self.run is None:
             raise ValueError("FusedMapper.result: no update has run yet")
-        tables, diagnostics = summarise(self.run, self.settings)
+        tables, diagnostics = summarise(self.run, self.settings, self.stopped)
         touched = self.touched.reshape(-1)
         obj = np.asarray(self.contacts.obj).reshape(-1)[touched]
         result = FusedResult(self.arena, self.noise, self.seed, self.poses, self.xy[touched], self.theta[touched], obj,

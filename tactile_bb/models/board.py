@@ -300,6 +300,37 @@ def table_row(board: Board, k) -> TableRow:
     return TableRow(board.table_pose[k], board.table_size[k], board.table_texture[k], board.table_active[k])
 
 
+@jax.custom_vjp
+def _take_row(x: Array, k) -> Array:
+    return x[k]
+
+
+def _take_row_fwd(x, k):
+    return x[k], (x, k)
+
+
+def _take_row_bwd(residuals, cotangent):
+    # The row's cotangent written into a zero array by a select: where many children
+    # read one row, their cotangents are then summed by a reduction over them, not
+    # added into the row one child at a time (on a GPU an atomic add, in an order
+    # that changes from run to run).
+    x, k = residuals
+    at_k = (jnp.arange(x.shape[0]) == k).reshape((-1,) + (1,) * (x.ndim - 1))
+    return jnp.where(at_k, cotangent, jnp.zeros_like(x)), None
+
+
+_take_row.defvjp(_take_row_fwd, _take_row_bwd)
+
+
+def parent_row(board: Board, k) -> TableRow:
+    """``table_row(board, k)`` for a leg's parent slot ``k``: the same values, and a
+    gradient the same from run to run on any device however many legs share the
+    parent (the per-pose map's polish differentiates through it: on one H100 its
+    poses had differed by up to 0.003 between two runs of one seed)."""
+    return TableRow(_take_row(board.table_pose, k), _take_row(board.table_size, k),
+                    _take_row(board.table_texture, k), board.table_active[k])
+
+
 def set_leg(board: Board, j, row: LegRow) -> Board:
     """``board`` with leg slot ``j`` replaced by ``row``."""
     return eqx.tree_at(

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from tactile_bb.geometry import rect_corners, rects_overlap, square_perimeter_distances, wrap_angle
-from tactile_bb.models.board import Board, LegRow, Shapelets, TableRow, leg_row, table_row, validate_board, validate_shapelets
+from tactile_bb.models.board import (Board, LegRow, Shapelets, TableRow, leg_row, parent_row, table_row, validate_board,
+                                     validate_shapelets)
 from tactile_bb.parallel import shard_batch
 from tactile_bb.params import ModelParams
 
@@ -77,7 +78,7 @@ def leg_log_prior(params: ModelParams, board: Board, leg: LegRow) -> Float[Array
     """``log delta3 + log p(L | pa(L))`` of an active leg (eqs. 8-9, 13, 16); 0 if inactive."""
     k = jnp.clip(leg.parent, 0, board.max_tables - 1)
     has_parent = (leg.parent >= 0) & board.table_active[k]
-    log_cause = jnp.log(params.alpha) - delta_table_leg(params, table_row(board, k), leg)
+    log_cause = jnp.log(params.alpha) - delta_table_leg(params, parent_row(board, k), leg)
     log_p = jnp.where(has_parent, jnp.logaddexp(jnp.log(params.c_L), log_cause), jnp.log(params.c_L))
     return jnp.where(leg.active, jnp.log(params.delta3) + log_p, 0.0)
 
