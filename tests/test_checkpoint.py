@@ -215,6 +215,7 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
 _KILLED_TEMPERING = """
     import hashlib, sys
     import jax
+    jax.config.update("jax_enable_x64", True)  # as the suite runs: the next test loads what this compiles
     import numpy as np
     import tactile_bb as tbb
     from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
