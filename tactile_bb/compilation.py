@@ -85,8 +85,8 @@ def threefry_kernels() -> Iterator[None]:
     has less to compile, and each hash is one more kernel launch. No effect on a CPU.
 
     Measured on one H100 (the paper's 400-pose map, fresh processes on empty caches,
-    three alternated pairs): a first map 30.9 s against 42.4 s, later maps 0.323 s
-    against 0.332 s (median of 18), the same maps. A fused-map step, a chain of small
+    three alternated pairs): a first map 30.9 s against 42.4 s (means of three), later
+    maps 0.321 s against 0.331 s (medians of eighteen), the same maps. A fused-map step, a chain of small
     kernels, took 2.4 times as long on an H200, so the fused map keeps the default."""
     # JAX exposes the setting as a config option only; its scoped form is internal.
     from jax._src import config as jax_config

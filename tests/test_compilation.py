@@ -1,6 +1,7 @@
 """The persistent compilation cache the command line turns on: a second process loads
 what the first compiled; off when asked; an unwritable folder costs a warning only.
-And the lighter CPU optimisation level: set once, never over a user's own choice."""
+And the lighter CPU optimisation level: set once, never over a user's own choice; GPU
+random hashes as kernels within ``threefry_kernels`` only, in the per-pose map."""
 
 import json
 import os

@@ -729,10 +729,10 @@ def _sample_until_mixed(key, model: ArenaModel, data, settings: FusedSettings, p
                         resume: bool = False, share: Share = Share(),
                         config: FusedConfig | None = None) -> tuple[FusedRun, str]:
     """``_sample``, continued from the rung-ordered states until ``stop_reason`` says
-    so (one compiled run), and its reason; ``on_round(rounds_done, rhat)`` hears of each further
-    round before it runs. Round ``r`` draws from ``fold_in(key, r)`` (round 0 from
-    ``key``), so the rounds saved to ``checkpoint`` and those run after a resume make
-    the same run. In a multi-process job (``share``) each process runs its block of
+    so (one compiled run), and that reason; ``on_round(rounds_done, rhat)`` hears of
+    each further round before it runs. Round ``r`` draws from ``fold_in(key, r)``
+    (round 0 from ``key``), so the rounds saved to ``checkpoint`` and those run after
+    a resume make the same run. In a multi-process job (``share``) each process runs its block of
     the ladders, the stop rule reads every ladder's counts, and the run returned is
     every ladder's (``tactile_bb.mapping.ladders``); each process checkpoints its own
     block. ``config`` goes to every round (``_sample``)."""
