@@ -114,12 +114,19 @@ def test_the_per_pose_map_lowers_its_draws_with_threefry_kernels(monkeypatch):
     from tactile_bb.sim.arena import paper_arena
 
     seen = []
+    simulate_shapelets = per_pose.simulate_shapelets
 
-    def simulate(*args, **kwargs):
-        seen.append(jax_config.threefry_gpu_kernel_lowering.value)
+    def simulate(*args, **kwargs):  # the contacts, then the sampler: both within
+        seen.append(("contacts", jax_config.threefry_gpu_kernel_lowering.value))
+        return simulate_shapelets(*args, **kwargs)
+
+    def anneal(*args, **kwargs):
+        seen.append(("inference", jax_config.threefry_gpu_kernel_lowering.value))
         raise RuntimeError("stop here")
 
     monkeypatch.setattr(per_pose, "simulate_shapelets", simulate)
+    monkeypatch.setattr(per_pose, "anneal_many", anneal)
     with pytest.raises(RuntimeError, match="stop here"):
         per_pose.run_mapping(paper_arena(), "realistic", 0, per_pose.MappingSettings.fast())
-    assert seen == [True] and not jax_config.threefry_gpu_kernel_lowering.value
+    assert seen == [("contacts", True), ("inference", True)]
+    assert not jax_config.threefry_gpu_kernel_lowering.value  # and off again after

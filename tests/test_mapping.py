@@ -252,6 +252,8 @@ def test_a_legs_parent_row_has_the_plain_gathers_values_and_gradient():
     with unittest.mock.patch.object(logjoint, "parent_row", board_module.table_row):
         plain = value_and_grad()
     assert float(ours[0]) == float(plain[0])
+    # In float64 the two sums differ only in their order: rounding at 1e-16 relative
+    # per term, far inside 1e-12.
     for mine, theirs in zip(ours[1], plain[1]):
         np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-12, atol=1e-12)
     assert np.abs(np.asarray(ours[1][0])).max() > 0  # the tables' poses do get a gradient
