@@ -1,6 +1,8 @@
-"""Compile less: JAX's persistent compilation cache, a lighter CPU optimisation level
-and a GPU compile spread over the host's cores, all on by default for the command
-line; and GPU random hashes as kernels, which the per-pose map lowers with.
+"""Compile less: JAX's persistent compilation cache, a lighter CPU optimisation level,
+a GPU compile spread over the host's cores and without XLA's autotuning, all on by
+default for the command line; GPU random hashes as kernels, which the per-pose map
+lowers with; and a program compiled on a thread beside the caller's work, where the
+host has cores to spare.
 
 A first ``tactile-bb map`` spends most of its time compiling; with the cache, later
 processes load the compiled programs from disk instead (JAX keys each entry by the
@@ -12,11 +14,14 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import os
+import threading
+import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import jax
+import jax.monitoring
 
 from tactile_bb.exported import use_exported_store
 
@@ -24,6 +29,7 @@ ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") di
 ENV_EXPORTED = "TACTILE_BB_EXPORTED"  # "off" (or "0") keeps the exported-program store off
 OPT_FLAG = "--xla_backend_optimization_level"
 GPU_THREADS_FLAG = "--xla_gpu_force_compilation_parallelism"
+GPU_AUTOTUNE_FLAG = "--xla_gpu_autotune_level"
 # Any PJRT plugin (CUDA, ROCm) installs the jax_plugins namespace; TPUs come with libtpu.
 GPU_PLUGINS = ("jax_plugins", "jax_cuda12_plugin", "jax_cuda13_plugin")
 ACCELERATOR_PLUGINS = GPU_PLUGINS + ("libtpu",)
@@ -36,9 +42,11 @@ def _installed(plugins) -> bool:
 def use_quick_compilation() -> None:
     """The command line's compiler settings, before JAX starts its backends: a lighter
     LLVM level on a CPU (``use_quick_cpu_compilation``), and a GPU program's LLVM
-    module compiled on every core (``use_parallel_gpu_compilation``)."""
+    module compiled on every core (``use_parallel_gpu_compilation``) without
+    autotuning (``use_untuned_gpu_compilation``)."""
     use_quick_cpu_compilation()
     use_parallel_gpu_compilation()
+    use_untuned_gpu_compilation()
 
 
 def use_quick_cpu_compilation(level: int = 1) -> bool:
@@ -75,6 +83,86 @@ def use_parallel_gpu_compilation(threads: int | None = None) -> bool:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {GPU_THREADS_FLAG}={int(threads)}".strip()
     return True
+
+
+def use_untuned_gpu_compilation() -> bool:
+    """Turn XLA's GPU autotuning off (``--xla_gpu_autotune_level=0``): each kernel's
+    default configuration, not the fastest in this process's timing of a few.
+
+    Autotuning is where XLA's compile is not deterministic: near-tied candidates are
+    ranked by a noisy clock, and two candidates need not round alike. On one H100 the
+    paper arena's per-pose maps of seeds 0-2 came out with other polished poses in 3
+    of 9 fresh processes with it; without it, 13 fresh processes on that H100 and on
+    H200s gave the same bits. A first map compiled no slower (0.8 s quicker per-pose,
+    4.2 s fused, within these hosts' spread), and later maps ran as fast. Sets
+    ``XLA_FLAGS``, so it must run before JAX starts its backends. Changes nothing
+    where the flag is already set or no GPU plugin is installed. Returns whether it
+    set the flag."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if GPU_AUTOTUNE_FLAG in flags or not _installed(GPU_PLUGINS):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {GPU_AUTOTUNE_FLAG}=0".strip()
+    return True
+
+
+def spare_cores(minimum: int = 4) -> bool:
+    """Whether the host has at least ``minimum`` cores: enough that a compile on a
+    thread beside the caller's work (``Beside``) has a core of its own. On a 2-core
+    CPU tracing and XLA's compile leave none idle, and it gained nothing."""
+    return (os.cpu_count() or 1) >= minimum
+
+
+LOWERING_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+MIN_LOWERING_S = 0.1  # the per-pose map's sampler lowers in 0.5-1.5 s, an eager operation in milliseconds
+
+
+class Beside:
+    """``fn(*args)`` run to completion on a thread of its own, so that the programs
+    it compiles are ready when the caller asks for them; ``wait()`` joins the thread,
+    re-raises its error and returns its wall seconds. Its compiles are the thread's:
+    ``Stages`` of the caller's thread does not count them.
+
+    The thread starts its work once the caller's thread has lowered its next program
+    to StableHLO (a lowering of at least ``MIN_LOWERING_S``: a program, not one of the
+    eager operations around it), or calls ``go()`` (where its programs were compiled
+    already). JAX traces under Python's lock, and two traces at once take as long as
+    one after the other, while XLA's compile, which follows the lowering, leaves the
+    lock free."""
+
+    def __init__(self, fn: Callable, *args, name: str = "compile beside"):
+        self._error: BaseException | None = None
+        self._seconds = 0.0
+        self._go = threading.Event()
+        self._caller = threading.get_ident()
+        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+
+        def work():
+            self._go.wait()
+            jax.monitoring.unregister_event_duration_listener(self._on_duration)
+            start = time.perf_counter()
+            try:
+                jax.block_until_ready(fn(*args))
+            except BaseException as err:  # noqa: BLE001 (handed to the caller in wait)
+                self._error = err
+            self._seconds = time.perf_counter() - start
+
+        self._thread = threading.Thread(target=work, name=name, daemon=True)
+        self._thread.start()
+
+    def _on_duration(self, event: str, duration: float, **_) -> None:
+        if event == LOWERING_EVENT and duration >= MIN_LOWERING_S and threading.get_ident() == self._caller:
+            self._go.set()
+
+    def go(self) -> None:
+        """Start the work now, if it has not started."""
+        self._go.set()
+
+    def wait(self) -> float:
+        self.go()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._seconds
 
 
 @contextlib.contextmanager

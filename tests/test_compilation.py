@@ -10,6 +10,7 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import pytest
 
 from tactile_bb.compilation import use_compilation_cache
@@ -81,13 +82,59 @@ def test_parallel_gpu_compilation_only_where_a_gpu_plugin_is_installed(monkeypat
     assert not compilation.use_parallel_gpu_compilation(16)
     monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_cuda12_plugin")
     assert not compilation.use_parallel_gpu_compilation(1)  # one thread: nothing to split
-    compilation.use_quick_compilation()  # both settings, as the command line asks for them
+    compilation.use_quick_compilation()  # every setting, as the command line asks for them
     threads = os.cpu_count() or 1
-    expected = f"--xla_gpu_force_compilation_parallelism={threads}" if threads > 1 else None
+    expected = (f"--xla_gpu_force_compilation_parallelism={threads} " if threads > 1 else "") + "--xla_gpu_autotune_level=0"
     assert os.environ.get("XLA_FLAGS") == expected  # the CPU's level is not set beside a GPU plugin
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_force_compilation_parallelism=3")
     assert not compilation.use_parallel_gpu_compilation(16)  # a user's choice stands
     assert os.environ["XLA_FLAGS"] == "--xla_gpu_force_compilation_parallelism=3"
+
+
+def test_gpu_autotuning_is_turned_off_only_where_a_gpu_plugin_is_installed(monkeypatch):
+    from tactile_bb import compilation
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "libtpu")
+    assert not compilation.use_untuned_gpu_compilation()
+    assert "XLA_FLAGS" not in os.environ
+    monkeypatch.setattr(compilation.importlib.util, "find_spec", lambda name: name == "jax_cuda12_plugin")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
+    assert not compilation.use_untuned_gpu_compilation()  # a user's choice stands
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_autotune_level=4"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert compilation.use_untuned_gpu_compilation()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"
+
+
+def test_work_beside_the_caller_is_waited_for_and_its_error_raised():
+    import threading
+    import time
+
+    import jax.monitoring
+
+    from tactile_bb import compilation
+    from tactile_bb.compilation import Beside
+
+    threads = []
+    done = Beside(lambda x: threads.append(threading.current_thread()) or jnp.sin(x), jnp.arange(3.0), name="sine")
+    jax.monitoring.record_event_duration_secs(compilation.LOWERING_EVENT, 0.01)  # an eager operation's lowering
+    other = threading.Thread(target=jax.monitoring.record_event_duration_secs,  # another thread's program
+                             args=(compilation.LOWERING_EVENT, 0.5))
+    other.start()
+    other.join()
+    time.sleep(0.2)
+    assert not threads, "the work should wait for this thread's next program"
+    jax.monitoring.record_event_duration_secs(compilation.LOWERING_EVENT, 0.5)  # this thread lowered a program
+    done._thread.join(timeout=60)
+    assert threads and threads[0] is not threading.current_thread() and threads[0].name == "sine"
+    assert done.wait() >= 0
+
+    def fails():
+        raise ValueError("no program")
+
+    with pytest.raises(ValueError, match="no program"):
+        Beside(fails).wait()
 
 
 def test_threefry_kernels_lower_a_gpu_programs_hashes_as_kernels_and_key_the_store():

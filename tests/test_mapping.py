@@ -193,6 +193,26 @@ def test_cli_map_end_to_end_small(tmp_path):
     assert cli.main(["map", "--noise", "loud", "--out", str(tmp_path)]) == 2
 
 
+def test_a_polish_compiled_beside_the_sampler_is_the_one_the_map_runs(monkeypatch):
+    """Where the host has cores to spare, the polish's program compiles on a thread
+    while the sampler works, and the map's own polish then compiles nothing: the
+    thread compiled the very program the map runs (its shapes, types and placement).
+    The earlier test's sampler program, on the paper arena; 150 polish steps make a
+    polish program of its own. Bit-identical maps beside or not are checked on the
+    400-pose map (``benchmarks/NOTES.md``); these 36-pose maps hold no table."""
+    from tactile_bb.mapping import per_pose
+
+    arena, settings = paper_arena(), MappingSettings.fast(grid=(3, 3, 4), polish_steps=150)
+    monkeypatch.setattr(per_pose, "spare_cores", lambda: True)
+    beside = per_pose.run_mapping(arena, "realistic", 0, settings)
+    compiled = beside.metrics["stage_compile_s"]
+    assert compiled["polish_beside"] > 0 and compiled["polish"] == 0.0
+    monkeypatch.setattr(per_pose, "spare_cores", lambda: False)
+    alone = per_pose.run_mapping(arena, "realistic", 0, settings)
+    assert "polish_beside" not in alone.metrics["stage_compile_s"]
+    assert alone.metrics["stage_compile_s"]["polish"] == 0.0  # the program compiled beside, reused
+
+
 def test_polish_moves_poses_when_a_shapelet_lies_inside_a_leg():
     # In float32 (as maps run) a report inside a leg's square once gave NaN gradients,
     # and BFGS then never left the starting poses. Everything is cast to float32 here
@@ -261,6 +281,8 @@ def test_a_legs_parent_row_has_the_plain_gathers_values_and_gradient():
 
 _POLISH_TWICE = """
     import hashlib, json
+    from tactile_bb.compilation import use_quick_compilation
+    use_quick_compilation()  # as the command line compiles: on a GPU, without autotuning
     import numpy as np
     from tactile_bb.mapping import MappingSettings, run_mapping
     from tactile_bb.sim import paper_arena
@@ -271,20 +293,29 @@ _POLISH_TWICE = """
 
 
 @pytest.mark.gpu
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_a_map_is_the_same_bits_twice_on_a_gpu():
-    """The paper arena's seed-1 map, twice in one process in float32 (a subprocess: the
-    suite runs in float64): the sampler's boards and the polished tables alike. On one
-    H100 the polished poses had differed by up to 0.003 between runs, through the
-    order of a GPU's atomic adds in the polish's gradient."""
+    """The paper arena's seed-1 map, twice in each of two fresh processes in float32
+    (subprocesses: the suite runs in float64), each compiling for itself (no shared
+    cache): the sampler's boards and the polished tables alike. On one H100 the
+    polished poses had differed by up to 0.003 between runs in one process, through
+    the order of a GPU's atomic adds in the polish's gradient, and between processes
+    in 3 of 9, through XLA's autotuning (which the command line turns off)."""
+    import os
     import subprocess
     import sys
     import textwrap
 
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(_POLISH_TWICE)], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-3000:]
-    first, second = json.loads(out.stdout.strip().splitlines()[-1])
-    assert first == second
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    processes = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", textwrap.dedent(_POLISH_TWICE)], capture_output=True, text=True,
+                             env=env)
+        assert out.returncode == 0, out.stderr[-3000:]
+        first, second = json.loads(out.stdout.strip().splitlines()[-1])
+        assert first == second
+        processes.append(first)
+    assert processes[0] == processes[1]
 
 
 def test_stages_split_out_the_compile_time():

@@ -19,7 +19,7 @@ import numpy as np
 import optimistix as optx
 
 from tactile_bb.arrays import device_array
-from tactile_bb.compilation import threefry_kernels
+from tactile_bb.compilation import Beside, spare_cores, threefry_kernels
 from tactile_bb.exported import exported_jit
 from tactile_bb.inference import SamplerConfig, anneal_many, domain_around, paper_schedule
 from tactile_bb.models import QUEUE_LENGTH, Board, Shapelets, canonical_board, log_joint
@@ -199,6 +199,21 @@ _polish_jit = exported_jit(lambda params, boards, shapelets, max_steps: canonica
     polish_tables(params, boards, shapelets, max_steps=max_steps)), name="polish", static_argnums=(3,))
 
 
+def _polish_on_one_device(params: ModelParams, boards: Board, shapelets: Shapelets, max_steps: int) -> Board:
+    # On one device: the sampler's boards are bit-identical for any device split,
+    # but BFGS would amplify the last-bit differences of another shard layout.
+    boards, shapelets = jax.device_put((boards, shapelets), jax.local_devices()[0])
+    return _polish_jit(params, boards, shapelets, max_steps)
+
+
+def _polish_empty_boards(params: ModelParams, empty: Board, shapelets: Shapelets, max_steps: int) -> Board:
+    """The polish of ``empty`` at every problem of ``shapelets``: the program the map's
+    polish runs (the same shapes and placement), on boards with nothing to move."""
+    count = shapelets.mask.shape[0]
+    boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), empty)
+    return _polish_on_one_device(params, boards, shapelets, max_steps)
+
+
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
                 params: ModelParams | None = None, progress: bool = False,
                 sensor: PhysicalSensor | None = None) -> MappingResult:
@@ -207,7 +222,11 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
 
     With a calibrated physical ``sensor`` the reports come from simulated strain (the
     ``noise`` argument is then ignored) and, unless ``params`` is given, the model's
-    sigma_r and sigma_theta are the sensor's calibrated spreads."""
+    sigma_r and sigma_theta are the sensor's calibrated spreads.
+
+    Where the host has cores to spare (``compilation.spare_cores``) the polish's
+    program compiles on a thread while the sampler's compiles and runs: its seconds
+    are ``stage_compile_s["polish_beside"]``, not the polish stage's."""
     stages = Stages("map", 4, progress)
     noise = report_noise(noise, sensor)
     params = model_params(arena, sensor) if params is None else params
@@ -222,18 +241,23 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
         stages.begin(f"inference ({poses.shape[0]} poses x {settings.num_chains} chains)")
         shapelets, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0, sigma)
         empty = Board.empty(settings.max_tables, settings.max_legs, params)
+        # A first map's polish compiles in about 4 s: beside the sampler's XLA compile.
+        beside = (Beside(_polish_empty_boards, params, empty, shapelets, settings.polish_steps, name="polish")
+                  if settings.polish and spare_cores() else None)
         keys = jax.random.split(k_infer, poses.shape[0])
-        result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
-                             settings.sampler_config())
+        try:
+            result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
+                                 settings.sampler_config())
+        finally:
+            if beside is not None:  # where the sampler's program was compiled already
+                beside.go()
     boards = _best_boards(result.states)
     raw = np.asarray(boards.table_pose)
     stages.end("inference")
     stages.begin("polish")
+    beside_seconds = None if beside is None else beside.wait()
     if settings.polish:
-        # On one device: the sampler's boards are bit-identical for any device split,
-        # but BFGS would amplify the last-bit differences of another shard layout.
-        boards, polish_shapelets = jax.device_put((boards, shapelets), jax.local_devices()[0])
-        boards = _polish_jit(params, boards, polish_shapelets, settings.polish_steps)
+        boards = _polish_on_one_device(params, boards, shapelets, settings.polish_steps)
     stages.end("polish", boards)
     stages.begin("scoring")
     active = np.asarray(boards.table_active)
@@ -248,6 +272,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     stages.end("scoring")
     out.metrics["stage_s"] = stages.seconds
     out.metrics["stage_compile_s"] = stages.compile_seconds
+    if beside_seconds is not None:
+        out.metrics["stage_compile_s"]["polish_beside"] = beside_seconds
     out.metrics["sensor"] = "geometric" if sensor is None else dict(kind="physics", **sensor.summary())
     stages.close()
     return out
