@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 from pathlib import Path
 
 MAX_SEED = 2**32 - 1  # PRNG keys and NumPy generators both take any seed up to here
@@ -71,6 +70,7 @@ def _noise(spec: str):
 
 
 def cmd_map(args) -> int:
+    from tactile_bb.compilation import Beside, spare_cores
     from tactile_bb.exported import preload_seconds, preloads
     from tactile_bb.files import check_output_folder, write_json
     from tactile_bb.inference.blackboard import TABLE_REACH
@@ -127,8 +127,15 @@ def cmd_map(args) -> int:
         # compiles leave the other cores idle). Each map's numbers are those it gives
         # alone. A run like the last one loads its programs in the background instead,
         # and keeps the maps one after the other.
-        fused_map = _beside(fused_map)
-    result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor)
+        fused_map = Beside(fused_map).wait
+        # Two maps compiling at once keep two cores busy: the per-pose polish compiles
+        # beside them only on a host of four cores or more (on two, a first run gained
+        # nothing: 55.2 and 62.3 s against 48.3 and 60.9 s).
+        compile_beside = spare_cores(4)
+    else:
+        compile_beside = None  # as the host allows
+    result = run_mapping(arena, noise, args.seed, settings, progress=True, sensor=sensor,
+                         compile_beside=compile_beside)
     m = result.metrics
     print(f"per pose: precision {m['precision']:.3f}  recall {m['recall']:.3f}  f1 {m['f1']:.3f}  "
           f"tables found {m['tables_found']}/{len(result.arena.tables)}  phantoms {m['phantoms']} "
@@ -169,30 +176,6 @@ def cmd_map(args) -> int:
               "objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
-
-
-def _beside(work):
-    """``work()`` started on a thread of its own; the returned function waits for its
-    result, or raises what it raised. A daemon thread: an interrupted command does not
-    wait for it."""
-    outcome = {}
-
-    def run():
-        try:
-            outcome["result"] = work()
-        except BaseException as err:  # noqa: BLE001 (raised again in the waiting thread)
-            outcome["error"] = err
-
-    thread = threading.Thread(target=run, name="tactile_bb-beside", daemon=True)
-    thread.start()
-
-    def wait():
-        thread.join()
-        if "error" in outcome:
-            raise outcome["error"]
-        return outcome["result"]
-
-    return wait
 
 
 def _join_job(args):

@@ -105,10 +105,14 @@ def use_untuned_gpu_compilation() -> bool:
     return True
 
 
-def spare_cores(minimum: int = 4) -> bool:
-    """Whether the host has at least ``minimum`` cores: enough that a compile on a
-    thread beside the caller's work (``Beside``) has a core of its own. On a 2-core
-    CPU tracing and XLA's compile leave none idle, and it gained nothing."""
+def spare_cores(minimum: int = 2) -> bool:
+    """Whether the host has at least ``minimum`` cores, so that a compile on a thread
+    beside the caller's (``Beside``) has a core of its own: a core that XLA's
+    compile of one program, on one thread, leaves idle. A first per-pose map with
+    its polish compiled so took 23.2 s against 25.1 s on a 2-core CPU (means of seven
+    alternated pairs) and 20.5 s against 25.9 s on a 16-core H200 host (three).
+    Work that already runs two compiles at once (the command line's two maps) asks
+    for more."""
     return (os.cpu_count() or 1) >= minimum
 
 
@@ -117,34 +121,38 @@ MIN_LOWERING_S = 0.1  # the per-pose map's sampler lowers in 0.5-1.5 s, an eager
 
 
 class Beside:
-    """``fn(*args)`` run to completion on a thread of its own, so that the programs
-    it compiles are ready when the caller asks for them; ``wait()`` joins the thread,
-    re-raises its error and returns its wall seconds. Its compiles are the thread's:
-    ``Stages`` of the caller's thread does not count them.
+    """``fn(*args)`` run on a thread of its own (a daemon: an interrupted caller does
+    not wait for it); ``wait()`` joins it and returns its result or raises its error,
+    and ``seconds`` is then its wall time. Its compiles are the thread's: ``Stages``
+    of the caller's thread does not count them.
 
-    The thread starts its work once the caller's thread has lowered its next program
-    to StableHLO (a lowering of at least ``MIN_LOWERING_S``: a program, not one of the
-    eager operations around it), or calls ``go()`` (where its programs were compiled
-    already). JAX traces under Python's lock, and two traces at once take as long as
-    one after the other, while XLA's compile, which follows the lowering, leaves the
-    lock free."""
+    With ``after_lowering`` the thread starts once the caller's thread has lowered its
+    next program to StableHLO (a lowering of at least ``MIN_LOWERING_S``: a program,
+    not one of the eager operations around it), or calls ``go()`` (where its programs
+    were compiled already). JAX traces under Python's lock, and two traces at once
+    take as long as one after the other, while XLA's compile, which follows the
+    lowering, leaves the lock free."""
 
-    def __init__(self, fn: Callable, *args, name: str = "compile beside"):
-        self._error: BaseException | None = None
-        self._seconds = 0.0
+    def __init__(self, fn: Callable, *args, name: str = "tactile_bb-beside", after_lowering: bool = False):
+        self._outcome: dict = {}
+        self.seconds = 0.0
         self._go = threading.Event()
         self._caller = threading.get_ident()
-        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+        if after_lowering:
+            jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+        else:
+            self._go.set()
 
         def work():
             self._go.wait()
-            jax.monitoring.unregister_event_duration_listener(self._on_duration)
+            if after_lowering:
+                jax.monitoring.unregister_event_duration_listener(self._on_duration)
             start = time.perf_counter()
             try:
-                jax.block_until_ready(fn(*args))
-            except BaseException as err:  # noqa: BLE001 (handed to the caller in wait)
-                self._error = err
-            self._seconds = time.perf_counter() - start
+                self._outcome["result"] = fn(*args)
+            except BaseException as err:  # noqa: BLE001 (raised again in the waiting thread)
+                self._outcome["error"] = err
+            self.seconds = time.perf_counter() - start
 
         self._thread = threading.Thread(target=work, name=name, daemon=True)
         self._thread.start()
@@ -157,12 +165,12 @@ class Beside:
         """Start the work now, if it has not started."""
         self._go.set()
 
-    def wait(self) -> float:
+    def wait(self):
         self.go()
         self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._seconds
+        if "error" in self._outcome:
+            raise self._outcome["error"]
+        return self._outcome["result"]
 
 
 @contextlib.contextmanager

@@ -11,6 +11,7 @@ import textwrap
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from tactile_bb.compilation import use_compilation_cache
@@ -107,7 +108,10 @@ def test_gpu_autotuning_is_turned_off_only_where_a_gpu_plugin_is_installed(monke
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"
 
 
-def test_work_beside_the_caller_is_waited_for_and_its_error_raised():
+def test_work_after_the_callers_lowering_waits_for_a_program_of_that_thread():
+    # The polish's compile starts once the sampler's program is lowered (so that the
+    # two traces do not share Python's lock); an eager operation's lowering, or
+    # another thread's, does not start it. (Its result and error: test_reliability.)
     import threading
     import time
 
@@ -117,7 +121,8 @@ def test_work_beside_the_caller_is_waited_for_and_its_error_raised():
     from tactile_bb.compilation import Beside
 
     threads = []
-    done = Beside(lambda x: threads.append(threading.current_thread()) or jnp.sin(x), jnp.arange(3.0), name="sine")
+    work = Beside(lambda x: threads.append(threading.current_thread()) or jnp.sin(x), jnp.arange(3.0), name="sine",
+                  after_lowering=True)
     jax.monitoring.record_event_duration_secs(compilation.LOWERING_EVENT, 0.01)  # an eager operation's lowering
     other = threading.Thread(target=jax.monitoring.record_event_duration_secs,  # another thread's program
                              args=(compilation.LOWERING_EVENT, 0.5))
@@ -126,15 +131,10 @@ def test_work_beside_the_caller_is_waited_for_and_its_error_raised():
     time.sleep(0.2)
     assert not threads, "the work should wait for this thread's next program"
     jax.monitoring.record_event_duration_secs(compilation.LOWERING_EVENT, 0.5)  # this thread lowered a program
-    done._thread.join(timeout=60)
+    work._thread.join(timeout=60)
     assert threads and threads[0] is not threading.current_thread() and threads[0].name == "sine"
-    assert done.wait() >= 0
-
-    def fails():
-        raise ValueError("no program")
-
-    with pytest.raises(ValueError, match="no program"):
-        Beside(fails).wait()
+    np.testing.assert_allclose(np.asarray(work.wait()), np.sin(np.arange(3.0)))
+    assert work.seconds >= 0
 
 
 def test_threefry_kernels_lower_a_gpu_programs_hashes_as_kernels_and_key_the_store():

@@ -203,11 +203,10 @@ def test_a_polish_compiled_beside_the_sampler_is_the_one_the_map_runs(monkeypatc
     from tactile_bb.mapping import per_pose
 
     arena, settings = paper_arena(), MappingSettings.fast(grid=(3, 3, 4), polish_steps=150)
-    monkeypatch.setattr(per_pose, "spare_cores", lambda: True)
-    beside = per_pose.run_mapping(arena, "realistic", 0, settings)
+    beside = per_pose.run_mapping(arena, "realistic", 0, settings, compile_beside=True)
     compiled = beside.metrics["stage_compile_s"]
     assert compiled["polish_beside"] > 0 and compiled["polish"] == 0.0
-    monkeypatch.setattr(per_pose, "spare_cores", lambda: False)
+    monkeypatch.setattr(per_pose, "spare_cores", lambda: False)  # the default follows the host
     alone = per_pose.run_mapping(arena, "realistic", 0, settings)
     assert "polish_beside" not in alone.metrics["stage_compile_s"]
     assert alone.metrics["stage_compile_s"]["polish"] == 0.0  # the program compiled beside, reused

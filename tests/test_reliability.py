@@ -283,11 +283,13 @@ def test_broken_datasets_are_named_not_tracebacks(tmp_path, capsys):
 def test_work_run_beside_gives_its_result_or_raises_its_error():
     # The command line's fused map runs on a thread beside the per-pose map: its
     # result comes back, and so does its error (a bad input is still one clear line).
-    assert cli._beside(lambda: 42)() == 42
+    from tactile_bb.compilation import Beside
+
+    assert Beside(lambda: 42).wait() == 42
 
     def bad():
         raise ValueError("FusedSettings.num_chains must be positive")
 
-    wait = cli._beside(bad)
+    beside = Beside(bad)
     with pytest.raises(ValueError, match="num_chains"):
-        wait()
+        beside.wait()

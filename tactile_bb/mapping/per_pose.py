@@ -206,17 +206,18 @@ def _polish_on_one_device(params: ModelParams, boards: Board, shapelets: Shapele
     return _polish_jit(params, boards, shapelets, max_steps)
 
 
-def _polish_empty_boards(params: ModelParams, empty: Board, shapelets: Shapelets, max_steps: int) -> Board:
-    """The polish of ``empty`` at every problem of ``shapelets``: the program the map's
-    polish runs (the same shapes and placement), on boards with nothing to move."""
+def _polish_empty_boards(params: ModelParams, empty: Board, shapelets: Shapelets, max_steps: int) -> None:
+    """The polish of ``empty`` at every problem of ``shapelets``, waited for: the
+    program the map's polish runs (the same shapes and placement), compiled on boards
+    with nothing to move."""
     count = shapelets.mask.shape[0]
     boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), empty)
-    return _polish_on_one_device(params, boards, shapelets, max_steps)
+    jax.block_until_ready(_polish_on_one_device(params, boards, shapelets, max_steps))
 
 
 def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: MappingSettings = MappingSettings(),
                 params: ModelParams | None = None, progress: bool = False,
-                sensor: PhysicalSensor | None = None) -> MappingResult:
+                sensor: PhysicalSensor | None = None, compile_beside: bool | None = None) -> MappingResult:
     """Run the paper's mapping experiment on ``arena`` and score it (``progress``
     shows a bar over the stages: contacts, inference, polish, scoring).
 
@@ -224,9 +225,10 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     ``noise`` argument is then ignored) and, unless ``params`` is given, the model's
     sigma_r and sigma_theta are the sensor's calibrated spreads.
 
-    Where the host has cores to spare (``compilation.spare_cores``) the polish's
-    program compiles on a thread while the sampler's compiles and runs: its seconds
-    are ``stage_compile_s["polish_beside"]``, not the polish stage's."""
+    With ``compile_beside`` (by default where the host has a core to spare,
+    ``compilation.spare_cores``) the polish's program compiles on a thread while the
+    sampler's compiles and runs: the thread's seconds are
+    ``stage_compile_s["polish_beside"]``, not the polish stage's. The map is the same."""
     stages = Stages("map", 4, progress)
     noise = report_noise(noise, sensor)
     params = model_params(arena, sensor) if params is None else params
@@ -242,8 +244,10 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
         shapelets, domains = _queues_and_domains(xy, theta, mask, math.hypot(*arena.table_size) + 1.0, sigma)
         empty = Board.empty(settings.max_tables, settings.max_legs, params)
         # A first map's polish compiles in about 4 s: beside the sampler's XLA compile.
-        beside = (Beside(_polish_empty_boards, params, empty, shapelets, settings.polish_steps, name="polish")
-                  if settings.polish and spare_cores() else None)
+        if compile_beside is None:
+            compile_beside = spare_cores()
+        beside = (Beside(_polish_empty_boards, params, empty, shapelets, settings.polish_steps, name="polish",
+                         after_lowering=True) if settings.polish and compile_beside else None)
         keys = jax.random.split(k_infer, poses.shape[0])
         try:
             result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
@@ -255,7 +259,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     raw = np.asarray(boards.table_pose)
     stages.end("inference")
     stages.begin("polish")
-    beside_seconds = None if beside is None else beside.wait()
+    if beside is not None:
+        beside.wait()
     if settings.polish:
         boards = _polish_on_one_device(params, boards, shapelets, settings.polish_steps)
     stages.end("polish", boards)
@@ -272,8 +277,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     stages.end("scoring")
     out.metrics["stage_s"] = stages.seconds
     out.metrics["stage_compile_s"] = stages.compile_seconds
-    if beside_seconds is not None:
-        out.metrics["stage_compile_s"]["polish_beside"] = beside_seconds
+    if beside is not None:
+        out.metrics["stage_compile_s"]["polish_beside"] = beside.seconds
     out.metrics["sensor"] = "geometric" if sensor is None else dict(kind="physics", **sensor.summary())
     stages.close()
     return out
