@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import jax.monitoring
 
-from tactile_bb.exported import use_exported_store
+from tactile_bb.exported import WORKS_FOR, use_exported_store
 
 ENV_DIR = "TACTILE_BB_CACHE_DIR"  # where the cache lives; "off" (or "0", "") disables it
 ENV_EXPORTED = "TACTILE_BB_EXPORTED"  # "off" (or "0") keeps the exported-program store off
@@ -131,7 +131,9 @@ class Beside:
     not one of the eager operations around it), or calls ``go()`` (where its programs
     were compiled already). JAX traces under Python's lock, and two traces at once
     take as long as one after the other, while XLA's compile, which follows the
-    lowering, leaves the lock free."""
+    lowering, leaves the lock free. Such a thread compiles its caller's programs
+    ahead of it, and the exported-program store lists what it uses as the caller's
+    (a next session loads them in the caller's order)."""
 
     def __init__(self, fn: Callable, *args, name: str = "tactile_bb-beside", after_lowering: bool = False):
         self._outcome: dict = {}
@@ -155,6 +157,8 @@ class Beside:
             self.seconds = time.perf_counter() - start
 
         self._thread = threading.Thread(target=work, name=name, daemon=True)
+        if after_lowering:
+            setattr(self._thread, WORKS_FOR, threading.current_thread())
         self._thread.start()
 
     def _on_duration(self, event: str, duration: float, **_) -> None:

@@ -355,6 +355,15 @@ def _read_entry(path: Path) -> tuple[bytes | None, dict]:
         return _BytesOnly(f).load(), pickle.load(f)
 
 
+# A thread that compiles its caller's programs ahead of it (``compilation.Beside``)
+# names the caller here: its uses are the caller's, in the session's list.
+WORKS_FOR = "tactile_bb_works_for"
+
+
+def _working_for(thread: threading.Thread) -> threading.Thread:
+    return getattr(thread, WORKS_FOR, None) or thread
+
+
 class _Preloader:
     """Loads the compiled programs a session's ``manifest`` lists, on one background
     thread started by the first program asked for (JAX is running by then, so a
@@ -378,7 +387,7 @@ class _Preloader:
         with self._lock:
             if path.parent == self.folder and path.name not in self.used:
                 self.used.append(path.name)
-                if threading.current_thread() is not threading.main_thread():
+                if _working_for(threading.current_thread()) is not threading.main_thread():
                     self._beside.add(path.name)
             if self._pool is None and self.listed:
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix="tactile_bb-preload")

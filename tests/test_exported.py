@@ -323,11 +323,16 @@ def test_a_sessions_list_names_the_main_threads_programs_first(store):
     # The command line's first run maps beside the main thread; the next run, whose
     # programs are all stored, maps on the main thread alone and asks for its
     # per-pose programs (the main thread's) first, so they are loaded first.
+    # A thread that compiles the main thread's programs ahead of it (the per-pose
+    # polish, compiled beside the sampler) counts as the main thread.
+    from tactile_bb.compilation import Beside
+
     key, scene, scale = _inputs()
     with exported.preloading("map"):
         beside = threading.Thread(target=lambda: ExportedJit(scatter, name="beside")(key, scene, scale, 0.25))
         beside.start()
         beside.join()
         ExportedJit(scatter, name="main")(key, scene, scale, 0.25)
+        Beside(ExportedJit(scatter, name="ahead"), key, scene, scale, 0.25, after_lowering=True).wait()
     (listed,) = store.glob(f"*{PROGRAMS_SUFFIX}")
-    assert [name.split("-")[0] for name in listed.read_text().split()] == ["main", "beside"]
+    assert [name.split("-")[0] for name in listed.read_text().split()] == ["main", "ahead", "beside"]
