@@ -9,12 +9,13 @@ import time
 import jax
 import jax.monitoring
 
+from tactile_bb.compilation import LOWERING_EVENT
 from tactile_bb.exported import LOAD_EVENT
 
 # The timings of a compilation: JAX's tracing to a jaxpr and lowering to StableHLO,
 # the load of a stored compiled program (timed by the exported-program store) and,
 # last, XLA's compile (a persistent-cache hit times its load from the cache there).
-COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", LOWERING_EVENT,
                   LOAD_EVENT, "/jax/core/compile/backend_compile_duration")
 
 
