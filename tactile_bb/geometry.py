@@ -52,15 +52,20 @@ def to_world(point: Float[ArrayLike, "2"], pose: Float[ArrayLike, "3"]) -> Float
 
 def rect_corners(
     pose: Float[ArrayLike, "3"], width: ArrayLike, breadth: ArrayLike
-) -> Float[Array, "4 2"]:
-    """World coordinates of the four corners of a ``width`` x ``breadth`` rectangle."""
-    pose = jnp.asarray(pose)
-    half = jnp.stack([jnp.asarray(width), jnp.asarray(breadth)]) / 2
-    local = jnp.asarray(CORNER_SIGNS, half.dtype) * half  # a NumPy float64 constant would promote float32
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+) -> Float[ArrayLike, "4 2"]:
+    """World coordinates of the four corners of a ``width`` x ``breadth`` rectangle.
+
+    A NumPy ``pose`` gives NumPy corners in float64 (the arena's own geometry, on the
+    host): op by op in JAX each of its dozen operations would compile a program of its
+    own in every process (about 3 s of a first map on a GPU)."""
+    xp = np if isinstance(pose, (np.ndarray, np.generic)) else jnp
+    pose = xp.asarray(pose)
+    half = xp.stack([xp.asarray(width), xp.asarray(breadth)]) / 2
+    local = xp.asarray(CORNER_SIGNS, half.dtype) * half  # a NumPy float64 constant would promote float32
+    c, s = xp.cos(pose[2]), xp.sin(pose[2])
     x = pose[0] + c * local[:, 0] - s * local[:, 1]
     y = pose[1] + s * local[:, 0] + c * local[:, 1]
-    return jnp.stack([x, y], -1)
+    return xp.stack([x, y], -1)
 
 
 def square_perimeter_distance(

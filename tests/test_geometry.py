@@ -25,6 +25,32 @@ def test_rect_corners_rotated_quarter_turn():
     np.testing.assert_allclose(c[0], [-1, 2], atol=1e-12)
 
 
+def test_rect_corners_of_a_numpy_pose_are_numpy_and_compile_nothing():
+    """The arena's geometry runs on the host: the same corners as JAX's, in float64,
+    without a compiled program."""
+    import jax.monitoring
+
+    from tactile_bb.mapping.stages import COMPILE_EVENTS
+
+    rng = np.random.default_rng(0)
+    poses = np.column_stack([rng.uniform(-20, 20, (50, 2)), rng.uniform(-math.pi, math.pi, 50)])
+    compiled = []
+
+    def listen(event, duration, **_):
+        if event in COMPILE_EVENTS:
+            compiled.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        host = [g.rect_corners(pose, 6.0, 4.0) for pose in poses]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert not compiled
+    assert all(isinstance(c, np.ndarray) and c.dtype == np.float64 and c.shape == (4, 2) for c in host)
+    traced = np.asarray(jax.vmap(lambda p: g.rect_corners(p, 6.0, 4.0))(jnp.asarray(poses)))
+    np.testing.assert_allclose(np.stack(host), traced, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize(
     "point, dist, side",
     [((1.0, 0.0), 0.75, 0), ((0.0, 2.0), 1.75, 1), ((-0.1, 0.0), 0.15, 2), ((0.0, -0.25), 0.0, 3), ((1.25, 1.25), math.sqrt(2), 0)],

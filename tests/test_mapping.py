@@ -317,6 +317,19 @@ def test_a_map_is_the_same_bits_twice_on_a_gpu():
     assert processes[0] == processes[1]
 
 
+def test_a_maps_keys_in_one_program_are_the_eager_splits():
+    from tactile_bb.mapping import fused, per_pose
+
+    key = jax.random.key(7)
+    k_sense, k_infer = jax.random.split(key)
+    got_sense, got_keys = per_pose._map_keys(key, 5)
+    assert np.array_equal(jax.random.key_data(got_sense), jax.random.key_data(k_sense))
+    assert np.array_equal(jax.random.key_data(got_keys), jax.random.key_data(jax.random.split(k_infer, 5)))
+    got_sense, got_fused = fused._map_keys(key)
+    assert np.array_equal(jax.random.key_data(got_sense), jax.random.key_data(k_sense))
+    assert np.array_equal(jax.random.key_data(got_fused), jax.random.key_data(jax.random.fold_in(key, 3)))
+
+
 def test_stages_split_out_the_compile_time():
     """``stage_compile_s``: a stage that compiles a new function records JAX's compile
     time, one that reuses it records none."""

@@ -569,6 +569,14 @@ def _wall_segments(run: FusedRun, model: ArenaModel) -> np.ndarray:
     return np.concatenate([pose[:, :2] - t, pose[:, :2] + t], -1).reshape(-1, 4)
 
 
+@jax.jit
+def _map_keys(key):
+    """The contacts' key and the sampler's, as an eager split and fold-in give them,
+    in one program (each would compile on its own, in every process)."""
+    k_sense, _ = jax.random.split(key)
+    return k_sense, jax.random.fold_in(key, 3)
+
+
 def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: FusedSettings = FusedSettings(),
                       params: ModelParams | None = None, progress: bool = False,
                       sensor: PhysicalSensor | None = None, robot: Robot = Robot(),
@@ -593,9 +601,7 @@ def run_fused_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: 
     stages = Stages("fused map", 4, progress)
     noise = report_noise(noise, sensor)
     params = matched_params(arena, noise, sensor, settings.table_sizes is None) if params is None else params
-    key = jax.random.key(seed)
-    k_sense, _ = jax.random.split(key)
-    k_fused = jax.random.fold_in(key, 3)
+    k_sense, k_fused = _map_keys(jax.random.key(seed))
     poses = pose_grid(arena, *settings.grid)
     stages.begin("contacts")
     xy, theta, contacts, sigma = simulate_reports(k_sense, arena, poses, noise, robot, sensor)
@@ -846,9 +852,7 @@ class FusedMapper:
         self.model = settings.model(self.params)
         # Built once: it reads the parameters back from the device, a wait per update.
         self.config = fused_config(settings, self.params)
-        key = jax.random.key(seed)
-        k_sense, _ = jax.random.split(key)
-        self.key = jax.random.fold_in(key, 3)
+        k_sense, self.key = _map_keys(jax.random.key(seed))
         self.poses = pose_grid(arena, *settings.grid)
         xy, theta, self.contacts, _ = simulate_reports(k_sense, arena, self.poses, self.noise, robot)
         self.touched = np.asarray(self.contacts.touched)  # [P, W]

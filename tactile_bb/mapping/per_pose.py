@@ -118,6 +118,15 @@ def _queues_and_domains(xy, theta, mask, margin, sigma=None):
     return shapelets, jax.vmap(lambda s: domain_around(s, margin))(shapelets)
 
 
+@functools.partial(jax.jit, static_argnums=1)
+def _map_keys(key, num_poses: int):
+    """The contacts' key and the sampler's ``num_poses`` keys, as two eager splits
+    would give them, in one program (each split and its unstacking would compile on
+    its own, in every process)."""
+    k_sense, k_infer = jax.random.split(key)
+    return k_sense, jax.random.split(k_infer, num_poses)
+
+
 @exported_jit(static_argnums=())
 def _best_boards(states) -> Board:
     """Each problem's MAP board over its chains."""
@@ -211,7 +220,7 @@ def _polish_empty_boards(params: ModelParams, empty: Board, shapelets: Shapelets
     program the map's polish runs (the same shapes and placement), compiled on boards
     with nothing to move."""
     count = shapelets.mask.shape[0]
-    boards = jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), empty)
+    boards = jax.tree.map(lambda x: device_array(np.broadcast_to(np.asarray(x), (count,) + x.shape)), empty)
     jax.block_until_ready(_polish_on_one_device(params, boards, shapelets, max_steps))
 
 
@@ -232,9 +241,8 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     stages = Stages("map", 4, progress)
     noise = report_noise(noise, sensor)
     params = model_params(arena, sensor) if params is None else params
-    key = jax.random.key(seed)
-    k_sense, k_infer = jax.random.split(key)
     poses = pose_grid(arena, *settings.grid)
+    k_sense, keys = _map_keys(jax.random.key(seed), poses.shape[0])
     # On a GPU the hashes run as kernels: a first map compiles 11 s less on an H100, later ones run as fast.
     with threefry_kernels():
         stages.begin("contacts")
@@ -248,7 +256,6 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
             compile_beside = spare_cores()
         beside = (Beside(_polish_empty_boards, params, empty, shapelets, settings.polish_steps, name="polish",
                          after_lowering=True) if settings.polish and compile_beside else None)
-        keys = jax.random.split(k_infer, poses.shape[0])
         try:
             result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
                                  settings.sampler_config())
@@ -269,7 +276,7 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
     out = MappingResult(
         arena=arena, noise=noise, seed=seed, poses=poses, shapelet_xy=xy, shapelet_theta=theta, shapelet_mask=mask,
         shapelet_obj=obj, tables=np.asarray(boards.table_pose), tables_active=active, raw_tables=raw,
-        map_log_joint=np.asarray(jnp.max(result.states.map_log_joint, -1)), overflow=int(jnp.sum(result.stats.overflow)),
+        map_log_joint=np.max(np.asarray(result.states.map_log_joint), -1), overflow=int(np.sum(np.asarray(result.stats.overflow))),
         runtime_s=0.0, settings=settings,
     )
     out.runtime_s = stages.elapsed()

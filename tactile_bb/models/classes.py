@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from tactile_bb.arrays import device_array, float_dtype
+
 
 class TableClasses(eqx.Module):
     """``sizes [C, 3]`` (width, breadth, leg width; dm) and ``log_prior [C]`` (nats,
@@ -49,11 +51,12 @@ class TableClasses(eqx.Module):
         weights (uniform by default; normalised here). Raises ``ValueError`` naming
         the argument on a bad size or weight."""
         sizes, weights, names = cls.checked(sizes, prior, names)
-        dtype = jnp.zeros(()).dtype
+        dtype = float_dtype()
         log_prior = np.log(weights / weights.sum())
         square = np.abs(sizes[:, 0] - sizes[:, 1]) < 1e-6
-        return cls(jnp.asarray(sizes, dtype), jnp.asarray(log_prior, dtype),
-                   jnp.asarray(log_prior - np.log(2.0) * square, dtype), jnp.asarray(np.unique(sizes[:, 2]), dtype), names)
+        # Placed without a compiled conversion each (the same values as jnp.asarray's).
+        return cls(device_array(sizes, dtype), device_array(log_prior, dtype),
+                   device_array(log_prior - np.log(2.0) * square, dtype), device_array(np.unique(sizes[:, 2]), dtype), names)
 
     @staticmethod
     def checked(sizes, prior=None, names=None) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
