@@ -82,17 +82,19 @@ def _cpu_seconds() -> float:
     return sum(_cpu_split())
 
 
-# Notebooks whose kernels compile the same programs (02 and 03 the annealing of one
-# small problem; 03 and 06 the per-pose map of the paper arena) run one after the
-# other on one worker (``--dist loadgroup``), so that the later ones load them from
-# the suite's cache folder. Every other file is its own group, as with ``loadfile``.
+# Each file's tests run on one worker (``--dist loadgroup``, every item in its file's
+# group: a test without a group would go to any worker, and a file's fixtures and
+# programs would be built on both). Notebooks whose kernels compile the same programs
+# (02 and 03 the annealing of one small problem; 03 and 06 the per-pose map of the
+# paper arena) are one group, run one after the other, so that the later ones load
+# those programs from the suite's cache folder.
 SHARED_NOTEBOOKS = ("02_blackboard_inference.ipynb", "03_mapping.ipynb", "06_fused_map.ipynb")
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.path.name in SHARED_NOTEBOOKS:
-            item.add_marker(pytest.mark.xdist_group("notebooks_sharing_programs"))
+        group = "notebooks_sharing_programs" if item.path.name in SHARED_NOTEBOOKS else item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.hookimpl(hookwrapper=True)
