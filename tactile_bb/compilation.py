@@ -1,6 +1,7 @@
 """Compile less: JAX's persistent compilation cache, a lighter CPU optimisation level,
-a GPU compile spread over the host's cores and without XLA's autotuning, all on by
-default for the command line; GPU random hashes as kernels, which the per-pose map
+a GPU compile spread over the host's cores and without XLA's autotuning, a garbage
+collector that seldom walks the heap while programs are traced, all on by default
+for the command line; GPU random hashes as kernels, which the per-pose map
 lowers with; and a program compiled on a thread beside the caller's work, where the
 host has cores to spare.
 
@@ -12,6 +13,7 @@ program, the device and the JAX/XLA versions, so a stale entry is never used).
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib.util
 import os
 import threading
@@ -41,12 +43,14 @@ def _installed(plugins) -> bool:
 
 def use_quick_compilation() -> None:
     """The command line's compiler settings, before JAX starts its backends: a lighter
-    LLVM level on a CPU (``use_quick_cpu_compilation``), and a GPU program's LLVM
-    module compiled on every core (``use_parallel_gpu_compilation``) without
-    autotuning (``use_untuned_gpu_compilation``)."""
+    LLVM level on a CPU (``use_quick_cpu_compilation``), a GPU program's LLVM module
+    compiled on every core (``use_parallel_gpu_compilation``) without autotuning
+    (``use_untuned_gpu_compilation``), and a garbage collector that seldom walks the
+    heap while programs are traced (``use_fewer_collections``)."""
     use_quick_cpu_compilation()
     use_parallel_gpu_compilation()
     use_untuned_gpu_compilation()
+    use_fewer_collections()
 
 
 def use_quick_cpu_compilation(level: int = 1) -> bool:
@@ -105,6 +109,32 @@ def use_untuned_gpu_compilation() -> bool:
     return True
 
 
+# CPython's defaults: a young-generation pass every 700 net allocations of tracked
+# objects, an oldest-generation pass (the whole heap) after ten of the middle one's.
+YOUNG_COLLECTION_EVERY = 50_000
+
+
+def use_fewer_collections(young: int = YOUNG_COLLECTION_EVERY) -> bool:
+    """Let CPython's cyclic garbage collector run rarely while JAX traces and lowers:
+    the objects alive now (the imports') are frozen out of its passes (``gc.freeze``),
+    and its young generation is collected every ``young`` allocations instead of 700
+    (the older ones after 20 and 100 of the younger passes).
+
+    Tracing and lowering a program allocate hundreds of thousands of objects, and at
+    the defaults every tenth pass of the middle generation walks the whole heap. On a
+    2-core CPU a first per-pose map of the paper arena spent 1.3-1.6 s in the
+    collector (six full passes), and 0.12-0.16 s with these settings, on the same
+    tables; `tests/test_fused.py` alone 4.7 s against 0.9 s, at the same peak memory.
+    What reference counting frees is freed as before; a cycle waits longer. Changes
+    nothing where the young generation's threshold is already ``young`` or more (the
+    user's choice stands). Returns whether it changed the thresholds."""
+    if gc.get_threshold()[0] >= young:
+        return False
+    gc.freeze()
+    gc.set_threshold(young, 20, 100)
+    return True
+
+
 def spare_cores(minimum: int = 2) -> bool:
     """Whether the host has at least ``minimum`` cores, so that a compile on a thread
     beside the caller's (``Beside``) has a core of its own: a core that XLA's
@@ -139,6 +169,7 @@ class Beside:
         self._outcome: dict = {}
         self.seconds = 0.0
         self._go = threading.Event()
+        self._cancelled = False
         self._caller = threading.get_ident()
         if after_lowering:
             jax.monitoring.register_event_duration_secs_listener(self._on_duration)
@@ -149,6 +180,9 @@ class Beside:
             self._go.wait()
             if after_lowering:
                 jax.monitoring.unregister_event_duration_listener(self._on_duration)
+            if self._cancelled:
+                self._outcome["error"] = RuntimeError(f"{name}: cancelled before it started")
+                return
             start = time.perf_counter()
             try:
                 self._outcome["result"] = fn(*args)
@@ -167,6 +201,13 @@ class Beside:
 
     def go(self) -> None:
         """Start the work now, if it has not started."""
+        self._go.set()
+
+    def cancel(self) -> None:
+        """Drop the work if it has not started (the caller failed before its programs
+        were compiled): a compile left running would outlive the call, and a process
+        that exits meanwhile aborts in XLA. Work already started runs on."""
+        self._cancelled = True
         self._go.set()
 
     def wait(self):

@@ -24,7 +24,13 @@ import jax  # noqa: E402
 import jax.monitoring  # noqa: E402
 import pytest  # noqa: E402
 
+from tactile_bb.compilation import use_fewer_collections  # noqa: E402
 from tactile_bb.mapping.stages import COMPILE_EVENTS  # noqa: E402
+
+# As the command line runs: the collector seldom walks the heap, which grows here
+# with every program the tests compile (tests/test_fused.py alone: 4.7 s of
+# collecting at CPython's defaults, 0.9 s so).
+use_fewer_collections()
 
 # References are compared in float64 throughout the suite.
 jax.config.update("jax_enable_x64", True)

@@ -72,6 +72,26 @@ def test_quick_cpu_compilation_sets_the_level_once_and_keeps_a_users_choice(monk
     assert "XLA_FLAGS" not in os.environ
 
 
+def test_fewer_collections_raise_the_young_threshold_once_and_keep_a_users_choice():
+    import gc
+
+    from tactile_bb import compilation
+
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(700, 10, 10)  # CPython's defaults
+        frozen = gc.get_freeze_count()
+        assert compilation.use_fewer_collections()
+        assert gc.get_threshold() == (compilation.YOUNG_COLLECTION_EVERY, 20, 100)
+        assert gc.get_freeze_count() >= frozen and gc.get_count()[0] < compilation.YOUNG_COLLECTION_EVERY
+        assert not compilation.use_fewer_collections()  # already set: unchanged
+        gc.set_threshold(10**6, 5, 5)
+        assert not compilation.use_fewer_collections()  # a user's choice stands
+        assert gc.get_threshold() == (10**6, 5, 5)
+    finally:
+        gc.set_threshold(*before)
+
+
 def test_parallel_gpu_compilation_only_where_a_gpu_plugin_is_installed(monkeypatch):
     from tactile_bb import compilation
 
@@ -135,6 +155,20 @@ def test_work_after_the_callers_lowering_waits_for_a_program_of_that_thread():
     assert threads and threads[0] is not threading.current_thread() and threads[0].name == "sine"
     np.testing.assert_allclose(np.asarray(work.wait()), np.sin(np.arange(3.0)))
     assert work.seconds >= 0
+
+
+def test_work_cancelled_before_it_started_never_runs():
+    # A map whose sampler fails drops its polish's compile: a compile left running
+    # would outlive the call (a process exiting meanwhile aborts in XLA).
+    from tactile_bb.compilation import Beside
+
+    ran = []
+    work = Beside(lambda: ran.append(1), name="dropped", after_lowering=True)
+    work.cancel()
+    work._thread.join(timeout=60)
+    assert not work._thread.is_alive() and not ran
+    with pytest.raises(RuntimeError, match="dropped: cancelled"):
+        work.wait()
 
 
 def test_threefry_kernels_lower_a_gpu_programs_hashes_as_kernels_and_key_the_store():

@@ -259,9 +259,12 @@ def run_mapping(arena: Arena, noise="realistic", seed: int = 0, settings: Mappin
         try:
             result = anneal_many(keys, params, shapelets, domains, empty, settings.schedule(), settings.num_chains,
                                  settings.sampler_config())
-        finally:
-            if beside is not None:  # where the sampler's program was compiled already
-                beside.go()
+        except BaseException:
+            if beside is not None:
+                beside.cancel()
+            raise
+        if beside is not None:  # where the sampler's program was compiled already
+            beside.go()
     boards = _best_boards(result.states)
     raw = np.asarray(boards.table_pose)
     stages.end("inference")
