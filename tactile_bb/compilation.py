@@ -109,8 +109,9 @@ def use_untuned_gpu_compilation() -> bool:
     return True
 
 
-# CPython's defaults: a young-generation pass every 700 net allocations of tracked
-# objects, an oldest-generation pass (the whole heap) after ten of the middle one's.
+# Net allocations of tracked objects between two passes over the young generation
+# (CPython's default is 700; its oldest generation, the whole heap, is walked after
+# ten passes over the middle one).
 YOUNG_COLLECTION_EVERY = 50_000
 
 

@@ -57,7 +57,8 @@ def rect_corners(
 
     A NumPy ``pose`` gives NumPy corners in float64 (the arena's own geometry, on the
     host): op by op in JAX each of its dozen operations would compile a program of its
-    own in every process (about 3 s of a first map on a GPU)."""
+    own in every process, and on a GPU each call is a round trip to the card (0.05 s
+    of every per-pose map of the paper arena on an H200)."""
     xp = np if isinstance(pose, (np.ndarray, np.generic)) else jnp
     pose = xp.asarray(pose)
     half = xp.stack([xp.asarray(width), xp.asarray(breadth)]) / 2
