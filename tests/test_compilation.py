@@ -80,10 +80,11 @@ def test_fewer_collections_raise_the_young_threshold_once_and_keep_a_users_choic
     before = gc.get_threshold()
     try:
         gc.set_threshold(700, 10, 10)  # CPython's defaults
+        alive = [[] for _ in range(100)]  # tracked objects made since any earlier freeze
         frozen = gc.get_freeze_count()
         assert compilation.use_fewer_collections()
         assert gc.get_threshold() == (compilation.YOUNG_COLLECTION_EVERY, 20, 100)
-        assert gc.get_freeze_count() >= frozen and gc.get_count()[0] < compilation.YOUNG_COLLECTION_EVERY
+        assert gc.get_freeze_count() >= frozen + len(alive)  # they are out of the collector's passes now
         assert not compilation.use_fewer_collections()  # already set: unchanged
         gc.set_threshold(10**6, 5, 5)
         assert not compilation.use_fewer_collections()  # a user's choice stands
