@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import tactile_bb.mapping.fused as fused_mapping
+import tactile_bb.mapping.stopping as stopping
 from tactile_bb.checkpoint import Checkpoint, CheckpointError, digest_of
 from tactile_bb.cli import main
 from tactile_bb.files import strict_json
@@ -80,8 +81,8 @@ def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypat
 
 def test_rounds_stop_only_once_the_map_held_still(monkeypatch):
     # The count's rule passes at every reading here, so the map's check alone decides.
-    monkeypatch.setattr(fused_mapping, "count_rhat", lambda counts, burn_in: 1.0)
-    monkeypatch.setattr(fused_mapping, "round_drift", lambda counts, num_samples: 0.0)
+    monkeypatch.setattr(stopping, "count_rhat", lambda counts, burn_in: 1.0)
+    monkeypatch.setattr(stopping, "round_drift", lambda counts, num_samples: 0.0)
     asked = []
 
     def still(samples, settings, now=None):  # held still once two rounds ran

@@ -11,11 +11,12 @@ import pytest
 
 from tactile_bb.files import write_json
 from tactile_bb.inference import fused as F
+from tactile_bb.inference import fused_moves
 from tactile_bb.inference import geometric_ladder
-from tactile_bb.mapping.fused import (ACCELERATOR_RUNGS, FusedSettings, _leader_clusters, fused_config,
-                                      map_held_still, run_fused_mapping, score_fused, stop_reason, summarise,
-                                      summarise_posts)
-from tactile_bb.mapping.scoring import heading_error
+from tactile_bb.mapping.fused import ACCELERATOR_RUNGS, FusedSettings, fused_config, run_fused_mapping, summarise
+from tactile_bb.mapping.scoring import heading_error, score_fused
+from tactile_bb.mapping.stopping import map_held_still, stop_reason
+from tactile_bb.mapping.summary import _leader_clusters, summarise_posts
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
                                      delta_swap_local, delta_wall_local, local_cause_sums, rasterise_free_space,
@@ -80,7 +81,7 @@ def _swap_move(model, data, arena, sums, j, new, w, pose, active):
 def _table_move(model, data, arena, sums, lj, row):
     state = F.FusedState(arena.board, arena.wall_pose, arena.wall_active, sums, jnp.zeros(8, bool), lj)
     delta = (delta_table(model.params, arena.board, 0, row, arena.board.leg_parent, arena.board.leg_corner)
-             + F._arena_table_delta(state, F.FusedProblem(model, data), 0, row, arena.board.leg_parent))
+             + fused_moves._arena_table_delta(state, F.FusedProblem(model, data), 0, row, arena.board.leg_parent))
     return delta, ArenaBoard(set_table(arena.board, 0, row), arena.wall_pose, arena.wall_active)
 
 
@@ -255,14 +256,14 @@ def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
     model, data = _scene()
     problem, config = F.FusedProblem(model, data), F.FusedConfig()
     # Compiled, each once: op by op they compiled some 100 small programs.
-    sides = jax.jit(lambda leg: F.swap_side_probabilities(problem, leg, config))
+    sides = jax.jit(lambda leg: fused_moves.swap_side_probabilities(problem, leg, config))
     at_wall = np.asarray(sides(jnp.array([1.0, -0.25, 0.0])))
     assert np.argmax(at_wall) == 1 and at_wall[1] > 0.95, at_wall
     nowhere = np.asarray(sides(jnp.array([8.0, -2.0, 0.3])))
     np.testing.assert_allclose(nowhere, 0.25)
     # The heading density given the leg is normalised over a turn.
     phi = np.linspace(-math.pi, math.pi, 20001)[:-1]
-    log_heading = jax.jit(jax.vmap(lambda p: F.log_swap_heading(problem, jnp.array([1.0, -0.25, 0.0]), p, config)))
+    log_heading = jax.jit(jax.vmap(lambda p: fused_moves.log_swap_heading(problem, jnp.array([1.0, -0.25, 0.0]), p, config)))
     density = np.exp(np.asarray(log_heading(phi)))
     np.testing.assert_allclose(float(np.sum(density) * (2 * math.pi / 20000)), 1.0, rtol=1e-6)
 

@@ -256,7 +256,8 @@ SCENE_DOMAIN = np.array([-3.0, 13.0, -3.0, 13.0])
 def _scene_run(xy, theta, seed=3):
     """The fused sampler on reports ``xy [S, 2]``, ``theta [S]`` (no walls, no free
     space): ``(problem, run, map tables, posts)``."""
-    from tactile_bb.mapping.fused import FusedSettings, summarise, summarise_posts
+    from tactile_bb.mapping.fused import FusedSettings, summarise
+    from tactile_bb.mapping.summary import summarise_posts
     from tactile_bb.models.classes import tables_and_chairs
 
     pad = SCENE_REPORTS - len(theta)
@@ -332,7 +333,8 @@ def test_a_chair_is_not_called_a_table():
 
 
 def test_scores_need_the_right_kind_of_object():
-    from tactile_bb.mapping.fused import FusedResult, FusedSettings, score_fused
+    from tactile_bb.mapping.fused import FusedResult, FusedSettings
+    from tactile_bb.mapping.scoring import score_fused
     from tactile_bb.sim.arena import Arena
     from tactile_bb.sim.contacts import noise_preset
 
