@@ -420,3 +420,49 @@ def test_a_table_move_weighs_the_legs_it_reaches_and_rejects_one_reaching_more_t
     for num_children, fits in ((TABLE_REACH, True), (TABLE_REACH + 1, False)):
         valid, overflow = walk(num_children)
         assert bool(valid) == fits and bool(overflow) != fits, num_children
+
+
+def test_moves_of_weight_zero_are_not_compiled():
+    """A step's switches hold only the moves it can draw (``jax.random.choice`` never
+    draws a weight of 0), and each move drawn reaches its own draw and its kind's
+    evaluation: the same branch runs as with every move's branch, so the same bits."""
+    from tactile_bb.inference import blackboard as bb
+    from tactile_bb.inference import fused_moves
+
+    for probs, kinds, draws, evaluations in (
+            ((0.5, 0, 0, 0, 0.5, 0), tbb.inference.moves.MOVE_KINDS, tbb.inference.moves.DRAWS,
+             tbb.inference.moves.EVALUATIONS),
+            ((0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0, 0, 0.1, 0, 0), fused_moves.MOVE_KINDS, fused_moves.DRAWS,
+             fused_moves.EVALUATIONS)):  # the fused sampler without walls, one leg width
+        for move in range(len(probs)):
+            at_draw, at_kind, kept_draws, kept_evaluations = bb.switched_moves(jnp.int32(move), probs, draws, kinds,
+                                                                               evaluations)
+            assert len(kept_draws) == sum(p > 0 for p in probs)
+            assert len(kept_evaluations) == len({kinds[i] for i, p in enumerate(probs) if p > 0})
+            if probs[move] > 0:
+                assert kept_draws[int(at_draw)] is draws[move]
+                assert kept_evaluations[int(at_kind)] is evaluations[kinds[move]]
+
+    # Traced, the per-pose step of leg moves alone switches over two draws, and its one
+    # kind (legs) needs no switch.
+    rng = np.random.default_rng(4)
+    from tactile_bb.models.synthetic import random_scene
+    _, shapelets = random_scene(rng, max_tables=2, max_legs=8, num_tables=1, num_shapelets=6)
+    problem = Problem.around(P, shapelets)
+    legs_only = SamplerConfig(move_probs=(0.5, 0, 0, 0, 0.5, 0))
+    states = jax.eval_shape(lambda: tbb.inference.init_states(problem, tbb.Board.empty(2, 8), (4,), legs_only))
+    jaxpr = jax.make_jaxpr(lambda k, s: tbb.inference.blackboard_step(k, s, problem, jnp.ones(4), legs_only))(
+        jax.random.key(0), states)
+    sizes = []
+
+    def walk(j):
+        for eqn in j.eqns:
+            if eqn.primitive.name == "cond":
+                sizes.append(len(eqn.params["branches"]))
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    if hasattr(sub, "eqns") or hasattr(sub, "jaxpr"):
+                        walk(getattr(sub, "jaxpr", sub))
+
+    walk(jaxpr.jaxpr)
+    assert sizes == [2], sizes

@@ -37,6 +37,7 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from tactile_bb.geometry import rect_corners
@@ -49,6 +50,22 @@ from tactile_bb.params import ModelParams
 
 MOVES = ("leg_birth_death", "child_birth_death", "table_birth_death", "reparent", "leg_walk", "table_walk")
 NUM_MOVES = len(MOVES)
+
+
+def switched_moves(move, move_probs, draws, move_kinds, evaluations):
+    """The two ``lax.switch``es of a step over the moves that can be drawn: ``(draw
+    index, kind index, draws, evaluations)``, without the branches of weight 0 (which
+    ``jax.random.choice`` never draws): a model without walls compiles no wall moves.
+    The same draws are made and the same branch runs, so the results are the same
+    bits."""
+    drawn = [i for i, p in enumerate(move_probs) if p > 0]
+    kinds = sorted({move_kinds[i] for i in drawn})
+    draw_at = np.zeros(len(move_probs), np.int32)
+    kind_at = np.zeros(len(move_probs), np.int32)
+    for position, i in enumerate(drawn):
+        draw_at[i], kind_at[i] = position, kinds.index(move_kinds[i])
+    return (jnp.asarray(draw_at)[move], jnp.asarray(kind_at)[move], [draws[i] for i in drawn],
+            [evaluations[k] for k in kinds])
 
 
 class SamplerConfig(eqx.Module):

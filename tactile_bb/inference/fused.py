@@ -116,8 +116,9 @@ def _step(move, keys, states: FusedState, problem, betas, config: FusedConfig):
 
     # The draws, then the evaluation of the move's kind: the leg evaluation, the
     # costliest, is compiled once for the five moves that share it.
-    drafts = jax.lax.switch(move, [draw(fn) for fn in DRAWS])
-    verdicts, info = jax.lax.switch(jnp.asarray(MOVE_KINDS)[move], [evaluate(fn) for fn in EVALUATIONS], drafts)
+    at_draw, at_kind, draws, evaluations = bb.switched_moves(move, config.move_probs, DRAWS, MOVE_KINDS, EVALUATIONS)
+    drafts = jax.lax.switch(at_draw, [draw(fn) for fn in draws])
+    verdicts, info = jax.lax.switch(at_kind, [evaluate(fn) for fn in evaluations], drafts)
     return apply_verdicts(states, verdicts), info
 
 

@@ -102,11 +102,13 @@ def blackboard_step(key: PRNGKeyArray, states: bb.ChainState, problem: bb.Proble
                                                                                            drafts)
 
     # Two switches on the batch's shared move: the draws, then the evaluation of the
-    # move's kind (each compiled once, however many moves share it). They return
-    # verdicts (a few rows per chain), applied to the boards outside, in place.
-    drafts = jax.lax.switch(move, [draw(fn) for fn in moves.DRAWS])
-    kind = jnp.asarray(moves.MOVE_KINDS)[move]
-    verdicts, info = jax.lax.switch(kind, [evaluate(fn) for fn in moves.EVALUATIONS], drafts)
+    # move's kind (each compiled once, however many moves share it; moves of weight 0
+    # not at all). They return verdicts (a few rows per chain), applied to the boards
+    # outside, in place.
+    at_draw, at_kind, draws, evaluations = bb.switched_moves(move, config.move_probs, moves.DRAWS, moves.MOVE_KINDS,
+                                                             moves.EVALUATIONS)
+    drafts = jax.lax.switch(at_draw, [draw(fn) for fn in draws])
+    verdicts, info = jax.lax.switch(at_kind, [evaluate(fn) for fn in evaluations], drafts)
     states = batched(bb.apply_verdict)(states, verdicts)
     return bb.track_map(states), info
 
