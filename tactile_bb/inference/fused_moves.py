@@ -16,8 +16,8 @@ from tactile_bb.inference import blackboard as bb
 from tactile_bb.inference import moves
 from tactile_bb.inference import proposals as Q
 from tactile_bb.inference import sizes
-from tactile_bb.inference.fused_state import (FusedConfig, FusedDraft, FusedProblem, FusedState, FusedVerdict, _from_bb,
-                                             _no_wall)
+from tactile_bb.inference.fused_state import (FusedConfig, FusedDraft, FusedProblem, FusedState, FusedVerdict,
+                                             draft_without_wall, verdict_of_table_move)
 from tactile_bb.inference.sizes import class_prior_delta
 from tactile_bb.models import TableRow, delta_leg_structure, leg_row, table_row
 from tactile_bb.models.arena import (ArenaData, ArenaModel, BlockChange, block_shapelets, delta_leg_local,
@@ -156,7 +156,7 @@ def draw_leg_birth_death(key, state: FusedState, problem: FusedProblem, config: 
     ratio = jnp.where(birth, -jnp.log(count + 1.0) - log_q, log_q + jnp.log(jnp.maximum(count, 1.0)))
     valid = jnp.where(birth, ~full, count > 0)
     row = moves._with_width(bb._new_leg(params, pose, -1, -1, birth), width)
-    return _no_wall(state, bb.leg_draft(board, jnp.where(birth, free, victim), row, ratio, valid, 0,
+    return draft_without_wall(state, bb.leg_draft(board, jnp.where(birth, free, victim), row, ratio, valid, 0,
                                         overflow=birth & full))
 
 
@@ -210,7 +210,7 @@ def draw_wall_walk(key, state: FusedState, problem: FusedProblem, config: FusedC
 def _shared(draw):
     """A blackboard draw (it reads no shapelet) on the arena's board."""
     def run(key, state, problem, config: FusedConfig):
-        return _no_wall(state, draw(key, state, problem, config.base))
+        return draft_without_wall(state, draw(key, state, problem, config.base))
     run.__name__ = draw.__name__
     return run
 
@@ -232,24 +232,24 @@ def evaluate_table(key, state: FusedState, problem: FusedProblem, beta, config: 
     shapelet enters a table move)."""
     verdict, info = bb.evaluate_table(key, state, problem, beta, config.base, fused.base,
                                       extra_delta=_arena_table_delta)
-    return _from_bb(problem, state, verdict), info
+    return verdict_of_table_move(problem, state, verdict), info
 
 
 def draw_table_resize(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
     """A table takes another size class (``tactile_bb.inference.sizes``)."""
     if problem.table_classes is None:  # the move's weight is zero then; its branch still compiles
-        return _no_wall(state, bb.table_draft(state.board, jnp.int32(0), table_row(state.board, 0),
+        return draft_without_wall(state, bb.table_draft(state.board, jnp.int32(0), table_row(state.board, 0),
                                               state.board.leg_parent, state.board.leg_corner,
                                               jnp.zeros((), state.log_joint.dtype), jnp.asarray(False), 8))
-    return _no_wall(state, sizes.draw_table_resize(key, state, problem, config.base, 8))
+    return draft_without_wall(state, sizes.draw_table_resize(key, state, problem, config.base, 8))
 
 
 def draw_leg_resize(key, state: FusedState, problem: FusedProblem, config: FusedConfig) -> FusedDraft:
     """A leg takes another leg width (``tactile_bb.inference.sizes``)."""
     if problem.table_classes is None:  # the move's weight is zero then; its branch still compiles
-        return _no_wall(state, bb.leg_draft(state.board, jnp.int32(0), leg_row(state.board, 0),
+        return draft_without_wall(state, bb.leg_draft(state.board, jnp.int32(0), leg_row(state.board, 0),
                                             jnp.zeros((), state.log_joint.dtype), jnp.asarray(False), 9))
-    return _no_wall(state, sizes.draw_leg_resize(key, state, problem, config.base, 9))
+    return draft_without_wall(state, sizes.draw_leg_resize(key, state, problem, config.base, 9))
 
 
 # ------------------------------------------------------------------ leg <-> wall piece

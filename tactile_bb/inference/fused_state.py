@@ -147,7 +147,7 @@ def apply_verdicts(states: FusedState, verdicts: FusedVerdict) -> FusedState:
     return FusedState(board, wall_pose, wall_active, sums, verdicts.leg_linked, verdicts.log_joint)
 
 
-def _from_bb(problem, state: FusedState, verdict: bb.Verdict) -> FusedVerdict:
+def verdict_of_table_move(problem, state: FusedState, verdict: bb.Verdict) -> FusedVerdict:
     """A table move's verdict (no shapelet or wall changes)."""
     W = state.wall_pose.shape[0]
     return FusedVerdict(verdict.leg_slot, verdict.leg, verdict.table_slot, verdict.table, verdict.leg_parent,
@@ -165,7 +165,8 @@ class FusedDraft(eqx.Module):
     wall_active: Bool[Array, ""]
 
 
-def _no_wall(state: FusedState, draft: bb.Draft) -> FusedDraft:
+def draft_without_wall(state: FusedState, draft: bb.Draft) -> FusedDraft:
+    """A blackboard draft that writes no wall piece (slot = capacity)."""
     return FusedDraft(draft, jnp.int32(state.wall_pose.shape[0]), state.wall_pose[0], jnp.asarray(False))
 
 
