@@ -326,11 +326,15 @@ def test_closed_loop_under_every_policy():
     _check_closed_loop(POLICIES)
 
 
-def test_explore_command_is_resumable(tmp_path, capsys):
+def test_explore_command_is_resumable(tmp_path, capsys, monkeypatch):
     import json
 
     from tactile_bb.cli import main
 
+    # Traced programs, as the library runs them: the fast experiment's arena has the
+    # shapes of the tests' two-table arena above, so the command reuses their compiled
+    # round (the stored programs have tests of their own, in tests/test_exported.py).
+    monkeypatch.setenv("TACTILE_BB_EXPORTED", "off")
     argv = ["explore", "--arenas", "1", "--fast", "--poses", "3", "--policies", "random,corrected", "--out", str(tmp_path)]
     assert main(argv) == 0
     summary = json.loads((tmp_path / "explore.json").read_text())  # strict JSON: no NaN

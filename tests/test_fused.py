@@ -230,24 +230,44 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
     assert permuted, "the swaps left every state at its first rung in every run: the check would not see a wrong order"
 
 
-def test_steps_grouped_between_swaps_are_the_steps_one_by_one(scene_runs):
-    # Where the swaps divide a record (20 steps, a swap check every 10), the run moves
-    # in groups of 10 steps that end with the swap check: the numbers of a run that
-    # checks after every step, bit for bit.
+# The driver's tests (groups of steps between swaps, blocks of ladders) check what
+# happens around the moves, which draw from the same keys whichever moves may be drawn:
+# the leg and wall moves alone make a program that compiles in half the time of all
+# eleven (7.7-9.5 s against 18.4 s for the scene's run, a fresh process each).
+DRIVER_MOVES = tuple(0.3 if name in ("leg_birth_death", "leg_walk") else 0.2 if name.startswith("wall_") else 0.0
+                     for name in F.MOVES)
+
+
+@pytest.fixture(scope="module")
+def driver_run():
+    """The unswept scene under the driver's moves: (problem, config, ladder, run)."""
     settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
     model, data = _scene()
     problem = F.FusedProblem(model, data)
-    config = fused_config(settings).for_model(model)
+    config = dataclasses.replace(fused_config(settings), move_probs=DRIVER_MOVES)
     empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, PARAMS)
     states = F.initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
-    ladder = jnp.asarray(geometric_ladder(settings.num_rungs, 0.5))
-    one_by_one = F.run_jit(jax.random.key(1), problem, states, ladder, 60, 20, 10, config, group=1)
-    grouped = scene_runs["unswept"]
+    ladder = geometric_ladder(settings.num_rungs, 0.5)
+    run = F.run_fused(jax.random.key(1), problem, states, ladder, settings.num_samples, settings.thin, config=config)
+    return problem, config, ladder, run
+
+
+def test_steps_grouped_between_swaps_are_the_steps_one_by_one(driver_run):
+    # Where the swaps divide a record (20 steps, a swap check every 10), the run moves
+    # in groups of 10 steps that end with the swap check: the numbers of a run that
+    # checks after every step, bit for bit.
+    problem, config, ladder, grouped = driver_run
+    states = F.initial_states(problem, ArenaBoard.empty(2, 8, 12, PARAMS), 2, 2, config)
+    one_by_one = F.run_jit(jax.random.key(1), problem, states, jnp.asarray(ladder), 60, 20, 10,
+                           config.for_model(problem.model), group=1)
     assert float(np.sum(grouped.stats.swap_attempts)) > 0 and float(np.sum(grouped.stats.swap_accepts)) > 0
+    accepted = np.asarray(grouped.stats.accepted)
+    assert all(accepted[F.MOVES.index(name)] > 0 for name in ("leg_birth_death", "leg_walk", "wall_birth_death",
+                                                               "wall_walk")), accepted
     for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(one_by_one), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="group"):
-        F.run_jit(jax.random.key(1), problem, states, ladder, 2, 20, 10, config, group=3)
+        F.run_jit(jax.random.key(1), problem, states, jnp.asarray(ladder), 2, 20, 10, config, group=3)
 
 
 def test_the_swap_puts_a_piece_on_the_side_a_legs_reports_face():
@@ -713,19 +733,14 @@ def test_the_mappers_free_space_follows_the_poses_it_is_given():
         mapper.free_space_of(np.zeros(count, bool))
 
 
-def test_blocks_of_the_ladders_give_the_run_of_all_of_them(scene_runs, monkeypatch):
+def test_blocks_of_the_ladders_give_the_run_of_all_of_them(driver_run, monkeypatch):
     # What the processes of a job do: each runs a block of the ladders, drawing what
     # those ladders draw in a run of all of them; gathered, the blocks are that run.
     from tactile_bb.distributed import Share
     from tactile_bb.mapping import ladders
 
-    run = scene_runs["unswept"]
-    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
-    config = fused_config(settings)
-    model, data = _scene()
-    problem = F.FusedProblem(model, data)
-    empty = ArenaBoard.empty(settings.max_tables, settings.max_legs, settings.max_walls, PARAMS)
-    states = F.initial_states(problem, empty, settings.num_rungs, 1, config)
+    problem, config, _, run = driver_run
+    states = F.initial_states(problem, ArenaBoard.empty(2, 8, 12, PARAMS), 2, 1, config)
     blocks = [F.run_fused(jax.random.key(1), problem, states, geometric_ladder(2, 0.5), 60, 20, config=config,
                           first_ladder=c, num_ladders=2) for c in range(2)]
     stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *blocks)
