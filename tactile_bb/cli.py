@@ -172,8 +172,9 @@ def cmd_map(args) -> int:
     if f["capacity_overflow"]:
         print(f"note: {f['capacity_overflow']} proposals found a board full ({fused_settings.max_tables} tables, "
               f"{fused_settings.max_legs} legs, {fused_settings.max_walls} wall pieces) or moved a table reaching more "
-              f"than {TABLE_REACH} legs, and were rejected: the map is the posterior over boards of at most that many "
-              "objects (FusedSettings sets the capacities)")
+              f"than {TABLE_REACH} legs, and were rejected; {f['capacity_overflow_beta1']} of them came from the chains "
+              "at beta = 1, whose boards are the map (the hotter rungs' boards fill first). The map is the posterior "
+              "over boards of at most that many objects (FusedSettings sets the capacities)")
     print(f"wrote {out / 'map.json'}, {out / 'metrics.json'}, {out / 'map.png'}, {out / 'per_pose.png'}")
     return 0
 

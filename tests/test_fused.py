@@ -233,15 +233,17 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
 # The driver's tests (groups of steps between swaps, blocks of ladders) check what
 # happens around the moves, which draw from the same keys whichever moves may be drawn:
 # the leg and wall moves alone make a program that compiles in half the time of all
-# eleven (7.7-9.5 s against 18.4 s for the scene's run, a fresh process each).
+# eleven (7.7-9.5 s against 18.4 s for the scene's run, a fresh process each). Four
+# wall pieces are fewer than the reports along the wall ask for: births find the board
+# full at both rungs.
 DRIVER_MOVES = tuple(0.3 if name in ("leg_birth_death", "leg_walk") else 0.2 if name.startswith("wall_") else 0.0
                      for name in F.MOVES)
 
 
 @pytest.fixture(scope="module")
 def driver_run():
-    """The unswept scene under the driver's moves: (problem, config, ladder, run)."""
-    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2, num_samples=60, thin=20)
+    """The unswept scene under the driver's moves: (problem, config, empty board, ladder, run)."""
+    settings = FusedSettings(max_tables=2, max_legs=8, max_walls=4, num_rungs=2, num_chains=2, num_samples=60, thin=20)
     model, data = _scene()
     problem = F.FusedProblem(model, data)
     config = dataclasses.replace(fused_config(settings), move_probs=DRIVER_MOVES)
@@ -249,21 +251,23 @@ def driver_run():
     states = F.initial_states(problem, empty, settings.num_rungs, settings.num_chains, config)
     ladder = geometric_ladder(settings.num_rungs, 0.5)
     run = F.run_fused(jax.random.key(1), problem, states, ladder, settings.num_samples, settings.thin, config=config)
-    return problem, config, ladder, run
+    return problem, config, empty, ladder, run
 
 
 def test_steps_grouped_between_swaps_are_the_steps_one_by_one(driver_run):
     # Where the swaps divide a record (20 steps, a swap check every 10), the run moves
     # in groups of 10 steps that end with the swap check: the numbers of a run that
     # checks after every step, bit for bit.
-    problem, config, ladder, grouped = driver_run
-    states = F.initial_states(problem, ArenaBoard.empty(2, 8, 12, PARAMS), 2, 2, config)
+    problem, config, empty, ladder, grouped = driver_run
+    states = F.initial_states(problem, empty, 2, 2, config)
     one_by_one = F.run_jit(jax.random.key(1), problem, states, jnp.asarray(ladder), 60, 20, 10,
                            config.for_model(problem.model), group=1)
     assert float(np.sum(grouped.stats.swap_attempts)) > 0 and float(np.sum(grouped.stats.swap_accepts)) > 0
     accepted = np.asarray(grouped.stats.accepted)
     assert all(accepted[F.MOVES.index(name)] > 0 for name in ("leg_birth_death", "leg_walk", "wall_birth_death",
                                                                "wall_walk")), accepted
+    # Refused births are counted at the rung of the chain that proposed them.
+    assert grouped.stats.overflow.shape == (2,) and np.all(np.asarray(grouped.stats.overflow) > 0)
     for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(one_by_one), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="group"):
@@ -362,6 +366,8 @@ def test_summary_of_the_scene_run(scene_runs):
     settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2)
     _, diagnostics = summarise(scene_runs["unswept"], settings)
     assert set(diagnostics) >= {"rhat_num_tables", "swap_rates", "acceptance", "capacity_overflow", "draws"}
+    overflow = np.asarray(scene_runs["unswept"].stats.overflow)  # per rung
+    assert (diagnostics["capacity_overflow"], diagnostics["capacity_overflow_beta1"]) == (overflow.sum(), overflow[0])
     assert diagnostics["draws"] == 30 * 2  # the second half of 60 records, two ladders
     assert len(diagnostics["swap_rates"]) == 1 and 0 <= diagnostics["swap_rates"][0] <= 1
 
@@ -739,8 +745,8 @@ def test_blocks_of_the_ladders_give_the_run_of_all_of_them(driver_run, monkeypat
     from tactile_bb.distributed import Share
     from tactile_bb.mapping import ladders
 
-    problem, config, _, run = driver_run
-    states = F.initial_states(problem, ArenaBoard.empty(2, 8, 12, PARAMS), 2, 1, config)
+    problem, config, empty, _, run = driver_run
+    states = F.initial_states(problem, empty, 2, 1, config)
     blocks = [F.run_fused(jax.random.key(1), problem, states, geometric_ladder(2, 0.5), 60, 20, config=config,
                           first_ladder=c, num_ladders=2) for c in range(2)]
     stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *blocks)

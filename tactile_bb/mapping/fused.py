@@ -287,7 +287,10 @@ def summarise(run: FusedRun, settings: FusedSettings, stopped: str | None = None
         "stopped": stopped or stop_reason(counts, settings, lambda: map_held_still(samples, settings, tables)),
         "swap_rates": run.stats.swap_rates(),
         "acceptance": run.stats.acceptance(),
-        "capacity_overflow": int(np.asarray(run.stats.overflow)),
+        # Refused for a full board: in all rungs, and in the chains at beta = 1, whose
+        # boards are the map (the hot rungs' boards fill first).
+        "capacity_overflow": int(np.sum(np.asarray(run.stats.overflow))),
+        "capacity_overflow_beta1": int(np.asarray(run.stats.overflow)[0]),
         "draws": int(draws),
     }
     return tables, diagnostics
