@@ -235,7 +235,7 @@ def test_a_continued_run_keeps_every_state_at_its_rung(scene_runs):
 # the leg and wall moves alone make a program that compiles in half the time of all
 # eleven (7.7-9.5 s against 18.4 s for the scene's run, a fresh process each). Four
 # wall pieces are fewer than the reports along the wall ask for: births find the board
-# full at both rungs.
+# full at both rungs, and those at beta = 1 are counted apart.
 DRIVER_MOVES = tuple(0.3 if name in ("leg_birth_death", "leg_walk") else 0.2 if name.startswith("wall_") else 0.0
                      for name in F.MOVES)
 
@@ -266,8 +266,8 @@ def test_steps_grouped_between_swaps_are_the_steps_one_by_one(driver_run):
     accepted = np.asarray(grouped.stats.accepted)
     assert all(accepted[F.MOVES.index(name)] > 0 for name in ("leg_birth_death", "leg_walk", "wall_birth_death",
                                                                "wall_walk")), accepted
-    # Refused births are counted at the rung of the chain that proposed them.
-    assert grouped.stats.overflow.shape == (2,) and np.all(np.asarray(grouped.stats.overflow) > 0)
+    # Refused births are counted, and those of the chains at beta = 1 apart (here some of each).
+    assert 0 < float(grouped.stats.overflow_beta1) < float(grouped.stats.overflow)
     for a, b in zip(jax.tree.leaves(grouped), jax.tree.leaves(one_by_one), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="group"):
@@ -366,8 +366,9 @@ def test_summary_of_the_scene_run(scene_runs):
     settings = FusedSettings(max_tables=2, max_legs=8, max_walls=12, num_rungs=2, num_chains=2)
     _, diagnostics = summarise(scene_runs["unswept"], settings)
     assert set(diagnostics) >= {"rhat_num_tables", "swap_rates", "acceptance", "capacity_overflow", "draws"}
-    overflow = np.asarray(scene_runs["unswept"].stats.overflow)  # per rung
-    assert (diagnostics["capacity_overflow"], diagnostics["capacity_overflow_beta1"]) == (overflow.sum(), overflow[0])
+    stats = scene_runs["unswept"].stats
+    assert (diagnostics["capacity_overflow"], diagnostics["capacity_overflow_beta1"]) == (stats.overflow,
+                                                                                        stats.overflow_beta1)
     assert diagnostics["draws"] == 30 * 2  # the second half of 60 records, two ladders
     assert len(diagnostics["swap_rates"]) == 1 and 0 <= diagnostics["swap_rates"][0] <= 1
 

@@ -46,13 +46,14 @@ from tactile_bb.models.arena import ArenaBoard
 
 class FusedStats(eqx.Module):
     """Move counts per type (summed over chains and steps), swap counts per rung pair,
-    and the proposals refused for a full board per rung (the rung of the chain that
-    proposed: the hot rungs' boards fill first, and only the first rung's are the map)."""
+    and the proposals refused for a full board: by every chain, and by the chains at
+    beta = 1, whose boards are the map (the hotter rungs' boards fill first)."""
 
     proposed: Float[Array, " moves"]
     valid: Float[Array, " moves"]
     accepted: Float[Array, " moves"]
-    overflow: Float[Array, " R"]
+    overflow: Float[Array, ""]
+    overflow_beta1: Float[Array, ""]
     swap_accepts: Float[Array, " R1"]
     swap_attempts: Float[Array, " R1"]
 
@@ -158,22 +159,22 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         raise ValueError(f"group: {group} steps must divide thin ({thin}) and swap_every ({swap_every})")
 
     def moves(carry, inputs):  # one step of a group: the chains' move, no swap
-        states, stats, betas, rung = carry
+        states, stats, betas, cold = carry
         states, info = _step(*inputs, states, problem, betas, config)
         one_hot = jax.nn.one_hot(info.move, NUM_MOVES)
+        # Two sums over the chains of one shape: on a GPU one kernel, as the total's was alone.
         stats = FusedStats(stats.proposed + jnp.sum(one_hot, 0), stats.valid + jnp.sum(one_hot * info.valid[:, None], 0),
                            stats.accepted + jnp.sum(one_hot * info.accepted[:, None], 0),
-                           stats.overflow + jnp.sum(rung * info.overflow[:, None], 0), stats.swap_accepts,
-                           stats.swap_attempts)
-        return (states, stats, betas, rung), None
+                           stats.overflow + jnp.sum(info.overflow), stats.overflow_beta1 + jnp.sum(info.overflow & cold),
+                           stats.swap_accepts, stats.swap_attempts)
+        return (states, stats, betas, cold), None
 
     def inner(carry, inputs):  # a group of steps, then the swap check of its last step
         states, labels, stats, t = carry
         move, keys, k_swap = inputs
         rungs = rung_of_state(labels).reshape(N)
         betas = ladder[rungs].astype(states.log_joint.dtype)
-        rung = jax.nn.one_hot(rungs, R, dtype=stats.overflow.dtype)  # [N, R]: each chain's rung
-        (states, stats, _, _), _ = jax.lax.scan(moves, (states, stats, betas, rung), (move, keys))
+        (states, stats, _, _), _ = jax.lax.scan(moves, (states, stats, betas, rungs == 0), (move, keys))
         last = t + group - 1
         due_swap = (last % swap_every) == swap_every - 1
         new_labels, acc, att = swap_rungs(k_swap[-1], states.log_joint.reshape(R, C), labels, ladder,
@@ -211,7 +212,8 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         return carry, sample
 
     zeros = jnp.zeros(NUM_MOVES)
-    stats = FusedStats(zeros, zeros, zeros, jnp.zeros(R), jnp.zeros(max(R - 1, 0)), jnp.zeros(max(R - 1, 0)))
+    stats = FusedStats(zeros, zeros, zeros, jnp.zeros(()), jnp.zeros(()), jnp.zeros(max(R - 1, 0)),
+                       jnp.zeros(max(R - 1, 0)))
     # States from another run (or another round's data) are re-evaluated against this
     # run's data first. The final states are not: their caches carry the moves' exact
     # changes since this refresh (and the periodic ones), and the next run refreshes

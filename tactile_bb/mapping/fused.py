@@ -289,8 +289,8 @@ def summarise(run: FusedRun, settings: FusedSettings, stopped: str | None = None
         "acceptance": run.stats.acceptance(),
         # Refused for a full board: in all rungs, and in the chains at beta = 1, whose
         # boards are the map (the hot rungs' boards fill first).
-        "capacity_overflow": int(np.sum(np.asarray(run.stats.overflow))),
-        "capacity_overflow_beta1": int(np.asarray(run.stats.overflow)[0]),
+        "capacity_overflow": int(np.asarray(run.stats.overflow)),
+        "capacity_overflow_beta1": int(np.asarray(run.stats.overflow_beta1)),
         "draws": int(draws),
     }
     return tables, diagnostics
