@@ -110,6 +110,7 @@ class Checkpoint:
                                   f"differs from the one {self.record} recorded")
         try:
             tree = eqx.tree_deserialise_leaves(io.BytesIO(data), like(progress) if callable(like) else like)
-        except Exception as err:  # a file of the right hash but another structure: a bug, named
-            raise CheckpointError(f"checkpoint arrays {arrays} do not fit the run's state: {err}") from None
+        except Exception as err:  # a file of the right hash but another structure: another version's, named
+            raise CheckpointError(f"checkpoint arrays {arrays} do not fit the run's state (saved by another version "
+                                  f"of tactile_bb?): {err}; run without resuming, or into another folder") from None
         return tree, progress
