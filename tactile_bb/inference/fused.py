@@ -162,7 +162,8 @@ def _run(key, problem: FusedProblem, states: FusedState, ladder, num_samples: in
         states, stats, betas, cold = carry
         states, info = _step(*inputs, states, problem, betas, config)
         one_hot = jax.nn.one_hot(info.move, NUM_MOVES)
-        # Two sums over the chains of one shape: on a GPU one kernel, as the total's was alone.
+        # Two sums over the chains of one shape, which XLA may fuse (a per-rung count, of
+        # another shape, may have cost a GPU kernel a step: benchmarks/NOTES.md).
         stats = FusedStats(stats.proposed + jnp.sum(one_hot, 0), stats.valid + jnp.sum(one_hot * info.valid[:, None], 0),
                            stats.accepted + jnp.sum(one_hot * info.accepted[:, None], 0),
                            stats.overflow + jnp.sum(info.overflow), stats.overflow_beta1 + jnp.sum(info.overflow & cold),
