@@ -16,7 +16,7 @@ from tactile_bb.inference import geometric_ladder
 from tactile_bb.mapping.fused import ACCELERATOR_RUNGS, FusedSettings, fused_config, run_fused_mapping, summarise
 from tactile_bb.mapping.scoring import heading_error, score_fused
 from tactile_bb.mapping.stopping import map_held_still, stop_reason
-from tactile_bb.mapping.summary import _leader_clusters, summarise_posts
+from tactile_bb.mapping.summary import WALL_GAP_PIECES, _continues_a_wall, _leader_clusters, summarise_posts
 from tactile_bb.models import LegRow, TableRow, delta_leg_structure, delta_table, set_leg, set_table
 from tactile_bb.models.arena import (ArenaBoard, ArenaModel, arena_data, arena_log_joint, delta_leg_local,
                                      delta_swap_local, delta_wall_local, local_cause_sums, rasterise_free_space,
@@ -432,6 +432,21 @@ def test_summary_clusters_tables_across_samples(scene_runs):
     np.testing.assert_allclose(posts[1]["pose"][:2], [22.025, 21.0], atol=1e-6)
 
 
+def test_a_lone_leg_in_a_gap_of_a_wall_is_wall_and_one_in_front_a_post():
+    model, width = ArenaModel(PARAMS), float(PARAMS.leg_width)
+    # Two pieces of a bottom wall (faces at y = 0, facing +y), a gap of 2.6 dm between them.
+    pieces = np.array([[5.0, 0.0, math.pi / 2], [8.8, 0.0, math.pi / 2]])
+    continues = lambda x, y, p=pieces: _continues_a_wall(np.array([x, y]), p, model, width)  # noqa: E731
+    assert continues(7.0, -0.25)  # its face on the wall's line, in the gap
+    assert continues(5.7, -0.9)  # less than two leg widths behind
+    assert not continues(7.0, 0.3)  # standing against the wall: a post
+    assert not continues(7.0, 0.1)  # in front of the line
+    assert not continues(7.0, -1.1)  # two leg widths and more behind
+    # Beyond one piece's end, as far as WALL_GAP_PIECES pieces along its line.
+    reach = (0.5 + WALL_GAP_PIECES) * model.wall_length
+    assert continues(5.0 - reach + 0.05, -0.25, pieces[:1]) and not continues(5.0 - reach - 0.05, -0.25, pieces[:1])
+
+
 def test_leader_clusters_equal_recounting_every_round():
     # The summary's clusters, with counts kept up to date block by block, are the ones
     # a full recount of the remaining poses' neighbours gives before every cluster.
@@ -503,7 +518,8 @@ def test_run_fused_checks_its_arguments(scene_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty", "twelve"])
+@pytest.mark.parametrize("name", ["paper", "rotated", "against_wall", "leg_width_apart", "single", "empty", "twelve",
+                                  "post_against_wall"])
 def test_fused_map_on_arenas(name, tmp_path):
     arena = {"paper": paper_arena(),
              "rotated": Arena(((8.0, 8.0, 0.7), (20.0, 9.0, -1.2), (14.0, 21.0, 1.5))),
@@ -511,10 +527,14 @@ def test_fused_map_on_arenas(name, tmp_path):
              # Facing legs 13 and 14 dm along x: their squares 0.5 dm (a leg width) apart.
              "leg_width_apart": Arena(((10.0, 15.0, 0.0), (17.0, 15.0, 0.0))),
              "single": Arena(((15.0, 15.0, 0.5),)), "empty": Arena(()),
-             "twelve": random_arena(0, 12, 36, 36)}[name]
+             "twelve": random_arena(0, 12, 36, 36),
+             # A post 0.05 dm from the left wall, its back face beside the wall's line.
+             "post_against_wall": Arena(((15.0, 15.0, 0.5),), posts=((0.3, 12.0, 0.0),))}[name]
     result = run_fused_mapping(arena, "realistic", 0, FusedSettings())
     m = result.metrics
     assert m["tables_outside_walls"] == 0
+    # Every confident post is a true one (none where a wall's pieces leave a gap).
+    assert m["map_posts"] == m["posts_found"] == len(arena.posts), result.posts
     if arena.tables:
         assert m["f1"] >= 0.95 and m["centre_error"] < 0.1
     else:

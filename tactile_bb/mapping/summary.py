@@ -28,6 +28,10 @@ def _circular_mean_pi(theta: np.ndarray, order: int = 2) -> float:
 
 # The least existence of a table or post the map lists (fewer draws are noise).
 MIN_EXISTENCE = 0.05
+# The longest run of a mapped wall's line, in wall pieces, that a lone leg behind the
+# line is taken to fill: wall pieces of fixed length tile a wall with gaps, and a leg
+# fills one at the prior cost of a piece.
+WALL_GAP_PIECES = 2
 
 
 def map_tables(samples, settings: FusedSettings) -> tuple[list[dict], int]:
@@ -85,9 +89,9 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
     clusters of existence >= ``MIN_EXISTENCE``. A lone leg whose centre lies within a
     leg width of a table's leg in the same draw is that leg counted twice (the model's
     soft overlap penalty lets a well-felt leg carry a copy), not a post. With the arena
-    ``model`` a cluster that continues a mapped wall (its centre within two leg widths
-    behind the line of one of the map's pieces, and within half a piece and a leg
-    width of it along the line) explains that wall's reports: it is wall, not a post."""
+    ``model`` a cluster that continues a mapped wall (``_continues_a_wall``: its
+    centre behind the line of one of the map's pieces, in a gap of the wall or beyond
+    its end) explains that wall's reports: it is wall, not a post."""
     samples = jax.tree.map(np.asarray, run.samples)
     start = int(settings.burn_in * samples.leg_active.shape[0])
     samples = jax.tree.map(lambda x: x[start:], samples)
@@ -135,11 +139,14 @@ def summarise_posts(run: FusedRun, settings: FusedSettings, model: ArenaModel | 
 
 def _continues_a_wall(point: np.ndarray, pieces: np.ndarray, model: ArenaModel, width: float) -> bool:
     """Whether ``point`` stands less than ``2 width`` behind the line of one of
-    ``pieces [N, 3]`` and within ``wall_length / 2 + width`` of it along the line."""
+    ``pieces [N, 3]``, within ``WALL_GAP_PIECES`` pieces of that piece's end along the
+    line: in a gap of the wall, or where a piece at its end would stand. A post
+    against a wall has its centre half a width in front of the line."""
     n = np.stack([np.cos(pieces[:, 2]), np.sin(pieces[:, 2])], -1)
     d = point[None] - pieces[:, :2]
     normal, along = np.sum(d * n, -1), n[:, 0] * d[:, 1] - n[:, 1] * d[:, 0]
-    return bool(np.any((normal < 0) & (normal > -2 * width) & (np.abs(along) <= model.wall_length / 2 + width)))
+    behind = (normal < 0) & (normal > -2 * width)
+    return bool(np.any(behind & (np.abs(along) <= (0.5 + WALL_GAP_PIECES) * model.wall_length)))
 
 
 def _cluster_size(sizes: np.ndarray, settings: FusedSettings) -> dict:
