@@ -239,7 +239,8 @@ def test_arena_tables_carry_their_own_size():
 def test_fused_settings_name_a_bad_rival_size():
     from tactile_bb.mapping.fused import FusedSettings
 
-    with pytest.raises(ValueError, match=r"FusedSettings.table_sizes: sizes must be finite and positive"):
+    with pytest.raises(ValueError, match=r"FusedSettings.table_sizes: sizes must be finite and positive, "
+                                         r"got \[\[6.0, 4.0\], \[0.0, 4.0\]\]$"):
         FusedSettings(table_sizes=((6.0, 4.0), (0.0, 4.0)))
     with pytest.raises(ValueError, match=r"FusedSettings.table_sizes must be"):
         FusedSettings(table_sizes=((6.0, 4.0, 0.5, 1.0),))
