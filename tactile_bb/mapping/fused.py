@@ -111,10 +111,10 @@ class FusedSettings:
                 raise ValueError("FusedSettings.table_sizes must be ((width, breadth[, leg_width]), ...), "
                                  f"got {self.table_sizes!r}")
             try:  # a stand-in leg width where none is given (the model's comes with its parameters)
-                TableClasses.checked([list(z[:2]) + [z[2] if len(z) == 3 else 1.0] for z in self.table_sizes])
-            except ValueError as err:  # named as given, without the stand-in
-                raise ValueError(f"FusedSettings.table_sizes: {str(err).split(', got ')[0]}, "
-                                 f"got {[list(z) for z in self.table_sizes]}") from None
+                TableClasses.checked([list(z[:2]) + [z[2] if len(z) == 3 else 1.0] for z in self.table_sizes],
+                                     given=[list(z) for z in self.table_sizes])
+            except ValueError as err:
+                raise ValueError(f"FusedSettings.table_sizes: {err}") from None
         for name in ("max_tables", "max_legs", "max_walls", "num_rungs", "num_chains", "num_samples", "thin", "min_rounds",
                      "max_rounds"):
             value = getattr(self, name)

@@ -59,17 +59,19 @@ class TableClasses(eqx.Module):
                    device_array(log_prior - np.log(2.0) * square, dtype), device_array(np.unique(sizes[:, 2]), dtype), names)
 
     @staticmethod
-    def checked(sizes, prior=None, names=None) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    def checked(sizes, prior=None, names=None, given=None) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
         """``of``'s arguments checked, as NumPy sizes ``[K, 3]``, weights ``[K]`` and
         names (no JAX array is made: settings check their sizes before a
-        multi-process job has started JAX)."""
+        multi-process job has started JAX). An error shows the sizes as ``given``
+        (default: ``sizes``), where a caller filled in what its user left out."""
+        shown = np.asarray(sizes, float).tolist() if given is None else given
         sizes = np.asarray(sizes, float)
         if sizes.ndim != 2 or sizes.shape[1] != 3 or sizes.shape[0] < 1:
             raise ValueError(f"sizes must be [[width, breadth, leg_width], ...], got shape {sizes.shape}")
         if not np.all(np.isfinite(sizes) & (sizes > 0)):
-            raise ValueError(f"sizes must be finite and positive, got {sizes.tolist()}")
+            raise ValueError(f"sizes must be finite and positive, got {shown}")
         if len({tuple(np.round(s, 9)) for s in sizes}) != len(sizes):
-            raise ValueError(f"sizes must be distinct, got {sizes.tolist()}")
+            raise ValueError(f"sizes must be distinct, got {shown}")
         weights = np.ones(len(sizes)) if prior is None else np.asarray(prior, float)
         if weights.shape != (len(sizes),) or not np.all(np.isfinite(weights) & (weights > 0)):
             raise ValueError(f"prior must hold {len(sizes)} positive weights, got {prior!r}")
