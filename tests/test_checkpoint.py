@@ -20,6 +20,7 @@ from tactile_bb.checkpoint import Checkpoint, CheckpointError, digest_of
 from tactile_bb.cli import main
 from tactile_bb.files import strict_json
 from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
+from tactile_bb.mapping.stages import without_timings
 from tactile_bb.sim.arena import random_arena
 
 ARENA = random_arena(1, 2, width=20, height=20)
@@ -47,8 +48,7 @@ def _stopped_after(fn, calls: int):
 
 def _scores(result):
     """The map and its scores as strict JSON text (NaN, for a score with no match, as null)."""
-    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
-    return json.dumps(strict_json([result.tables, metrics]), sort_keys=True)
+    return json.dumps(strict_json([result.tables, without_timings(result.metrics)]), sort_keys=True)
 
 
 def test_a_run_stopped_after_a_round_resumes_bit_identically(tmp_path, monkeypatch):
@@ -209,9 +209,14 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
     out = _finish(*cli(tmp_path / "cut", "--resume"))
     assert "resuming the fused map" in out
     for name in ("map.json", "metrics.json"):
-        whole_json, cut_json = (_without_times(json.loads((tmp_path / run / name).read_text())) for run in ("whole", "cut"))
+        whole_json, cut_json = (without_timings(json.loads((tmp_path / run / name).read_text())) for run in ("whole", "cut"))
         assert whole_json == cut_json, name
 
+
+# The checkpoints' tests run the tempering driver under the leg moves alone: what they
+# check (segments, saves, resumes) is the driver's, and the program compiles in about
+# half the time of all six moves' (5.5 s against 10.5 s in XLA, a fresh process each).
+LEG_MOVES = (0.5, 0.0, 0.0, 0.0, 0.5, 0.0)  # leg birth/death and leg walk (blackboard.MOVES)
 
 _KILLED_TEMPERING = """
     import hashlib, sys
@@ -219,15 +224,16 @@ _KILLED_TEMPERING = """
     jax.config.update("jax_enable_x64", True)  # as the suite runs: the next test loads what this compiles
     import numpy as np
     import tactile_bb as tbb
-    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    from tactile_bb.inference import Problem, SamplerConfig, geometric_ladder, parallel_tempering
     from tactile_bb.models.synthetic import random_scene
 
     board, shapelets = random_scene(np.random.default_rng(3), num_tables=1, num_orphans=1, max_tables=4, max_legs=16)
     problem = Problem.around(tbb.ModelParams.paper(), shapelets)
     run = parallel_tempering(jax.random.key(5), problem, board, geometric_ladder(3, 0.3), 2, 6000, swap_every=5,
-                             checkpoint=sys.argv[1], checkpoint_every=30, resume=sys.argv[2:] == ["--resume"])
+                             config=SamplerConfig(move_probs=%r), checkpoint=sys.argv[1], checkpoint_every=30,
+                             resume=sys.argv[2:] == ["--resume"])
     print(hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(run))).hexdigest())
-"""
+""" % (LEG_MOVES,)
 
 
 @pytest.mark.timeout(600)
@@ -250,24 +256,19 @@ def test_a_tempering_process_killed_mid_chain_resumes_bit_identically(tmp_path):
     assert json.loads(record.read_text())["progress"] == 6000
 
 
-def _without_times(record: dict) -> dict:
-    """A result file without its timings (the only fields a resumed run may change)."""
-    return {k: _without_times(v) if isinstance(v, dict) and k == "per_pose" else v
-            for k, v in record.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
-
-
 def test_a_tempering_run_cut_between_checkpoints_resumes_bit_identically(tmp_path, monkeypatch):
     import jax
 
     import tactile_bb as tbb
-    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    from tactile_bb.inference import Problem, SamplerConfig, geometric_ladder, parallel_tempering
     from tactile_bb.inference import sampler
     from tactile_bb.models.synthetic import random_scene
 
     board, shapelets = random_scene(np.random.default_rng(3), num_tables=1, num_orphans=1, max_tables=4, max_legs=16)
     problem = Problem.around(tbb.ModelParams.paper(), shapelets)
     run = lambda key=jax.random.key(5), **kw: parallel_tempering(key, problem, board, geometric_ladder(3, 0.3), 2, 90,
-                                                                 swap_every=5, checkpoint_every=30, **kw)
+                                                                 swap_every=5, config=SamplerConfig(move_probs=LEG_MOVES),
+                                                                 checkpoint_every=30, **kw)
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
     whole = run(checkpoint=tmp_path / "whole")
     assert same(whole, run()), "checkpointing changed the run"

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from tactile_bb.distributed import Share, start
+from tactile_bb.mapping.stages import without_timings
 
 _WORKER = """
 import json, os, sys, time
@@ -153,8 +154,8 @@ def test_a_fused_map_split_over_two_processes_is_the_one_process_map(tmp_path):
     assert one["map"] == two["map"] and one["posts"] == two["posts"]
     np.testing.assert_allclose(np.array(two["walls"]), np.array(one["walls"]), rtol=0, atol=1e-6)
     scores = [json.loads((tmp_path / name / "metrics.json").read_text()) for name in ("alone", "job")]
-    timing = ("stage_s", "stage_compile_s", "runtime_s", "per_pose")
-    assert {k: v for k, v in scores[0].items() if k not in timing} == {k: v for k, v in scores[1].items() if k not in timing}
+    fused_scores = [{k: v for k, v in without_timings(s).items() if k != "per_pose"} for s in scores]
+    assert fused_scores[0] == fused_scores[1]
     # Each process keeps its own ladders' checkpoint (a resume of the job reads them).
     assert sorted(p.name for p in (tmp_path / "job" / "checkpoint").glob("*.json")) == ["fused-0-of-2.json",
                                                                                       "fused-1-of-2.json"]
@@ -171,6 +172,7 @@ share = start(f"127.0.0.1:{port}", 2, index)
 import tactile_bb.mapping.fused as fused_mapping
 from tactile_bb.checkpoint import Checkpoint
 from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
+from tactile_bb.mapping.stages import without_timings
 from tactile_bb.sim.arena import random_arena
 
 folder = os.path.join(out, mode if mode != "resumed" else "cut")
@@ -199,7 +201,7 @@ if mode == "cut":
 settings = FusedSettings.fast(grid=(2, 2, 4), num_samples=20, thin=10, min_rounds=3, max_rounds=3)
 result = run_fused_mapping(random_arena(1, 2, width=20, height=20), "realistic", 0, settings, checkpoint=folder,
                            resume=mode == "resumed")
-metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
+metrics = without_timings(result.metrics)
 print(json.dumps({"share": list(share), "map": strict_json([result.tables, metrics, result.walls.tolist()])}))
 """
 

@@ -40,6 +40,7 @@ _MAP_ON_DEVICES = """
     import numpy as np
     import tactile_bb as tbb
     from tactile_bb.mapping import MappingSettings, run_mapping
+    from tactile_bb.mapping.stages import without_timings
     from tactile_bb.models.synthetic import random_scene
     from tactile_bb.sim.arena import paper_arena
 
@@ -51,13 +52,16 @@ _MAP_ON_DEVICES = """
     boards = jax.tree.map(lambda *x: np.stack(x), *[b for b, _ in scenes])
     shapelets = jax.tree.map(lambda *x: np.stack(x), *[s for _, s in scenes])
     log_joint = tbb.evaluate_log_joint(tbb.ModelParams.paper(), boards, shapelets)
-    metrics = {k: v for k, v in result.metrics.items() if k not in ("runtime_s", "stage_s", "stage_compile_s")}
+    metrics = without_timings(result.metrics)
     # Tempering with its ladders split over the devices, swaps included: every array of the result.
     import hashlib
-    from tactile_bb.inference import Problem, geometric_ladder, parallel_tempering
+    # Under the leg moves alone (birth/death, walk): the split is the driver's, and the
+    # program compiles in half the time of all six moves'.
+    from tactile_bb.inference import Problem, SamplerConfig, geometric_ladder, parallel_tempering
     board, sh = scenes[0]
     run = parallel_tempering(jax.random.key(5), Problem.around(tbb.ModelParams.paper(), sh), board,
-                             geometric_ladder(3, 0.3), 4, 100, swap_every=5)
+                             geometric_ladder(3, 0.3), 4, 100, swap_every=5,
+                             config=SamplerConfig(move_probs=(0.5, 0.0, 0.0, 0.0, 0.5, 0.0)))
     split = len(run.states.log_joint.sharding.device_set)
     tempering = [hashlib.sha256(np.asarray(x).tobytes()).hexdigest() for x in jax.tree.leaves(run)]
     print(json.dumps(dict(devices=len(jax.devices()), tables=result.tables.tolist(), raw=result.raw_tables.tolist(),

@@ -19,6 +19,17 @@ COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", LOWERING_EVENT,
                   LOAD_EVENT, "/jax/core/compile/backend_compile_duration")
 
 
+# The fields of ``metrics.json`` that time a run (wall seconds): the only ones that may
+# differ between two runs of the same arguments, a resumed run included.
+TIMING_FIELDS = ("runtime_s", "stage_s", "stage_compile_s", "background_load_s")
+
+
+def without_timings(metrics: dict) -> dict:
+    """``metrics`` without its ``TIMING_FIELDS``, also inside a nested ``per_pose``."""
+    return {k: without_timings(v) if k == "per_pose" and isinstance(v, dict) else v
+            for k, v in metrics.items() if k not in TIMING_FIELDS}
+
+
 class Stages:
     """Times consecutive stages of the thread that makes it; ``end`` waits for the
     arrays a stage produced (JAX dispatches asynchronously) before it reads the clock."""
