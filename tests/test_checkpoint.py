@@ -19,6 +19,7 @@ import tactile_bb.mapping.stopping as stopping
 from tactile_bb.checkpoint import Checkpoint, CheckpointError, digest_of
 from tactile_bb.cli import main
 from tactile_bb.files import strict_json
+from tactile_bb.inference.blackboard import MOVES
 from tactile_bb.mapping.fused import FusedSettings, run_fused_mapping
 from tactile_bb.mapping.stages import without_timings
 from tactile_bb.sim.arena import random_arena
@@ -216,7 +217,7 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
 # The checkpoints' tests run the tempering driver under the leg moves alone: what they
 # check (segments, saves, resumes) is the driver's, and the program compiles in about
 # half the time of all six moves' (5.5 s against 10.5 s in XLA, a fresh process each).
-LEG_MOVES = (0.5, 0.0, 0.0, 0.0, 0.5, 0.0)  # leg birth/death and leg walk (blackboard.MOVES)
+LEG_MOVES = tuple(0.5 if name in ("leg_birth_death", "leg_walk") else 0.0 for name in MOVES)
 
 _KILLED_TEMPERING = """
     import hashlib, sys

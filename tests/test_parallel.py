@@ -58,10 +58,11 @@ _MAP_ON_DEVICES = """
     # Under the leg moves alone (birth/death, walk): the split is the driver's, and the
     # program compiles in half the time of all six moves'.
     from tactile_bb.inference import Problem, SamplerConfig, geometric_ladder, parallel_tempering
+    from tactile_bb.inference.blackboard import MOVES
+    leg_moves = tuple(0.5 if name in ("leg_birth_death", "leg_walk") else 0.0 for name in MOVES)
     board, sh = scenes[0]
     run = parallel_tempering(jax.random.key(5), Problem.around(tbb.ModelParams.paper(), sh), board,
-                             geometric_ladder(3, 0.3), 4, 100, swap_every=5,
-                             config=SamplerConfig(move_probs=(0.5, 0.0, 0.0, 0.0, 0.5, 0.0)))
+                             geometric_ladder(3, 0.3), 4, 100, swap_every=5, config=SamplerConfig(move_probs=leg_moves))
     split = len(run.states.log_joint.sharding.device_set)
     tempering = [hashlib.sha256(np.asarray(x).tobytes()).hexdigest() for x in jax.tree.leaves(run)]
     print(json.dumps(dict(devices=len(jax.devices()), tables=result.tables.tolist(), raw=result.raw_tables.tolist(),
