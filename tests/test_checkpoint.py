@@ -211,7 +211,9 @@ def test_the_command_line_killed_mid_chain_resumes_to_the_same_map(tmp_path):
     assert "resuming the fused map" in out
     for name in ("map.json", "metrics.json"):
         whole_json, cut_json = (without_timings(json.loads((tmp_path / run / name).read_text())) for run in ("whole", "cut"))
-        assert whole_json == cut_json, name
+        # Named, so that a new timing field missing from TIMING_FIELDS is seen as one.
+        differing = sorted(k for k in whole_json.keys() | cut_json.keys() if whole_json.get(k) != cut_json.get(k))
+        assert not differing, (name, differing)
 
 
 # The checkpoints' tests run the tempering driver under the leg moves alone: what they
